@@ -1,0 +1,5 @@
+import sys
+
+from anymate_data.cli.app import main
+
+sys.exit(main())

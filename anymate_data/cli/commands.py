@@ -1,0 +1,114 @@
+"""What each command does once its options are parsed: resolve the config, call the library, print."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from anymate_data.cli.output import emit_json, is_quiet, say
+from anymate_data.config import Config, resolve
+from anymate_data.errors import UserError
+from anymate_data.pipeline import StageResult, run_stage
+from anymate_data.run.layout import RunDir
+
+VERBOSE = False
+
+
+def open_run(run_path: Path, recipe: Path | None, overrides: dict, command: str) -> tuple[RunDir, Config]:
+    """The run directory and this command's resolved configuration (saved into run.json)."""
+    run = RunDir(run_path)
+    if run_path.exists() and not run_path.is_dir():
+        raise UserError(f"{run_path} exists and is not a directory")
+    if run_path.is_dir() and any(run_path.iterdir()) and not run.exists():
+        raise UserError(f"{run_path} is not empty and is not a run directory (no run.json)")
+    config = resolve(run.stored_config(), recipe, overrides)
+    run.root.mkdir(parents=True, exist_ok=True)
+    run.write_meta(config.to_dict(), command)
+    return run, config
+
+
+def run_overrides(workers=None, executor=None, ray_address=None) -> dict:
+    return {"run": {"workers": workers, "executor": executor, "ray_address": ray_address}}
+
+
+def report(result: StageResult, json_out: bool) -> None:
+    if json_out:
+        emit_json(dataclasses.asdict(result))
+        return
+    say(result.line())
+    if VERBOSE or result.counts.get("failed") or result.counts.get("dropped"):
+        for reason, n in sorted(result.reasons.items(), key=lambda kv: (-kv[1], kv[0])):
+            say(f"  {n:5d}  {reason}")
+
+
+def ingest(run_path, paths, source, license, workers=None, config=None, force=False, json_out=False):
+    from anymate_data.stages.ingest import IngestStage
+
+    run, cfg = open_run(run_path, config, run_overrides(workers), "ingest")
+    stage = IngestStage([str(p) for p in paths], source=source, license=license)
+    report(run_stage(stage, run, cfg, force=force, quiet=is_quiet() or json_out), json_out)
+
+
+def extract(run_path, workers=None, timeout=None, memory_limit=None, executor=None, ray_address=None,
+            config=None, force=False, json_out=False):
+    from anymate_data.stages.extract import ExtractStage
+
+    overrides = run_overrides(workers, executor, ray_address)
+    overrides["extract"] = {"timeout_s": timeout, "memory_limit_mb": memory_limit}
+    run, cfg = open_run(run_path, config, overrides, "extract")
+    result = run_stage(ExtractStage(), run, cfg, force=force, quiet=is_quiet() or json_out)
+    record_blender_version(run, cfg)
+    report(result, json_out)
+
+
+def record_blender_version(run: RunDir, config: Config) -> None:
+    """run.json names the Blender that extracted (from the records, so no worker is started for it)."""
+    from anymate_data.stages.base import read_stage_records
+
+    versions = {r.details.get("blender_version") for r in read_stage_records(run, "extract")} - {None}
+    if versions:
+        run.write_meta(config.to_dict(), "extract", blender_version=", ".join(sorted(versions)))
+
+
+def status(run_path, json_out=False):
+    from anymate_data.status import format_status, run_status
+
+    result = run_status(RunDir(run_path))
+    if json_out:
+        emit_json(result)
+    else:
+        say(format_status(result))
+
+
+def parse_plants(plants: list[str]) -> dict[str, int]:
+    parsed = {}
+    for entry in plants:
+        name, sep, count = entry.partition("=")
+        if not sep or not count.isdigit():
+            raise UserError(f"--plant takes NAME=COUNT, got {entry!r}")
+        parsed[name] = int(count)
+    return parsed
+
+
+def synth(out, count, seed, formats, plants, workers=None, json_out=False):
+    from anymate_data.synth.make import make_assets
+
+    format_list = [f.strip().lower() for f in formats.split(",") if f.strip()]
+    bad = sorted(set(format_list) - {"fbx", "glb", "dae"})
+    if bad or not format_list:
+        raise UserError(f"--formats takes fbx, glb, dae; got {formats!r}")
+    if count < 0:
+        raise UserError("--count must be >= 0")
+    summary = make_assets(Path(out), count=count, seed=seed, formats=tuple(format_list),
+                          plants=parse_plants(plants), workers=workers or 2, quiet=is_quiet() or json_out)
+    if json_out:
+        emit_json(summary)
+    else:
+        say(f"synth: {summary['written']} assets in {out} ({summary['failed']} failed)")
+
+
+def run_recipe(run_path, recipe, workers=None, executor=None, ray_address=None, force=False):
+    from anymate_data.recipe import run_all
+
+    run, cfg = open_run(run_path, recipe, run_overrides(workers, executor, ray_address), "run")
+    run_all(run, cfg, force=force, quiet=is_quiet(), say=say)

@@ -1,0 +1,152 @@
+"""One resolved configuration: defaults < recipe (TOML) < command-line flags and ANYMATE_* variables.
+
+A recipe (`pipelines/*.toml`) has one table per section below; unknown keys are an error, so a typo
+never silently falls back to a default. The resolved configuration is stored in the run's `run.json`,
+and later commands on the same run start from it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from anymate_data.errors import UserError
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSection:
+    workers: int = 2
+    executor: str = "local"  # local | ray
+    ray_address: str | None = None
+    # Assets are grouped into this many tasks by a hash of their id: fixed, so adding assets to a run
+    # never moves old assets to other tasks.
+    task_buckets: int = 256
+
+
+@dataclasses.dataclass(frozen=True)
+class SynthSource:
+    count: int = 0
+    seed: int = 0
+    formats: tuple[str, ...] = ("fbx", "glb", "dae")
+    plants: dict[str, int] = dataclasses.field(default_factory=dict)
+    source: str = "synth"
+    license: str = "CC0-1.0"
+
+
+@dataclasses.dataclass(frozen=True)
+class IngestSource:
+    path: str = ""
+    source: str = "local"
+    license: str = "unknown"
+
+
+@dataclasses.dataclass(frozen=True)
+class SourcesSection:
+    synth: SynthSource = SynthSource()
+    ingest: tuple[IngestSource, ...] = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class ExtractSection:
+    timeout_s: float = 120.0
+    memory_limit_mb: int = 4096
+    recycle_after: int = 200
+    fidelity_tolerance: float = 1e-4
+    fidelity_frames: int = 3
+    # An asset whose attempts were all cut short by a crash of the whole run is not tried again.
+    max_attempts: int = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    run: RunSection = RunSection()
+    sources: SourcesSection = SourcesSection()
+    extract: ExtractSection = ExtractSection()
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _build(cls, data: dict[str, Any], where: str):
+    """Build dataclass `cls` from a dict, rejecting unknown keys and coercing nested sections."""
+    if not isinstance(data, dict):
+        raise UserError(f"config: [{where}] must be a table")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise UserError(f"config: unknown key(s) in [{where}]: {', '.join(unknown)}")
+    values = {}
+    for name, value in data.items():
+        default = getattr(cls(), name)
+        if dataclasses.is_dataclass(default):
+            values[name] = _build(type(default), value, f"{where}.{name}")
+        elif name == "ingest":
+            values[name] = tuple(_build(IngestSource, v, f"{where}.ingest") for v in value)
+        elif isinstance(default, tuple):
+            values[name] = tuple(value)
+        elif isinstance(default, bool) or isinstance(default, (int, float, str, dict)) or default is None:
+            values[name] = _coerce(value, default, f"{where}.{name}")
+        else:
+            values[name] = value
+    return cls(**values)
+
+
+def _coerce(value, default, where: str):
+    if default is None or isinstance(default, dict):
+        return value
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise UserError(f"config: {where} must be true or false")
+        return value
+    try:
+        return type(default)(value)
+    except (TypeError, ValueError):
+        raise UserError(f"config: {where} must be a {type(default).__name__}, got {value!r}") from None
+
+
+def config_from_dict(data: dict[str, Any]) -> Config:
+    return _build(Config, data, "recipe")
+
+
+def load_recipe(path: Path) -> dict[str, Any]:
+    """Read a TOML recipe; relative source paths are made relative to the recipe's folder."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise UserError(f"config: no such recipe: {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise UserError(f"config: {path}: {exc}") from None
+    for entry in data.get("sources", {}).get("ingest", []):
+        if "path" in entry and not Path(entry["path"]).is_absolute():
+            entry["path"] = str((path.parent / entry["path"]).resolve())
+    return data
+
+
+def merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    """Recursive dict merge; `override` wins. Values equal to None in `override` are ignored."""
+    merged = dict(base)
+    for key, value in override.items():
+        if value is None:
+            continue
+        if isinstance(value, dict):
+            merged[key] = merge(merged.get(key) if isinstance(merged.get(key), dict) else {}, value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def resolve(stored: dict | None, recipe: Path | None, overrides: dict[str, Any]) -> Config:
+    """The configuration of one command: stored run config, then the recipe, then flag overrides."""
+    data: dict[str, Any] = dict(stored or {})
+    if recipe is not None:
+        data = merge(data, load_recipe(recipe))
+    data = merge(data, overrides)
+    config = config_from_dict(data)
+    if config.run.executor not in ("local", "ray"):
+        raise UserError(f"--executor must be 'local' or 'ray', got {config.run.executor!r}")
+    if config.run.workers < 1:
+        raise UserError("--workers must be at least 1")
+    return config

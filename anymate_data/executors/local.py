@@ -1,0 +1,77 @@
+"""The local executor: a stage's tasks on a process pool, with a progress bar.
+
+The pool's processes run only our own code; untrusted assets are handled one level further down, in
+Blender worker processes that those processes supervise. A pool process that dies anyway (the
+machine's OOM killer, a bug) breaks the pool: the executor starts a new pool and resubmits the tasks
+that had not finished; their journals keep what they already did.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import multiprocessing.util
+from collections import Counter
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+
+from tqdm import tqdm
+
+from anymate_data.config import Config
+from anymate_data.run.layout import RunDir
+from anymate_data.run.tasks import Task
+from anymate_data.stages.base import Stage, TaskSummary, close_open_resources, execute_task
+
+POOL_RESTARTS = 2
+
+
+def _pool_initializer() -> None:
+    # Pool processes leave through os._exit, which skips atexit; multiprocessing's finalizers do run.
+    multiprocessing.util.Finalize(None, close_open_resources, exitpriority=10)
+
+
+def run_tasks_local(stage: Stage, run: RunDir, config: Config, tasks: list[Task], quiet: bool = False
+                    ) -> list[TaskSummary]:
+    total = sum(len(t.items) for t in tasks)
+    counts: Counter = Counter()
+    summaries: list[TaskSummary] = []
+    with tqdm(total=total, desc=stage.name, unit="asset", disable=quiet or not tasks, leave=False) as bar:
+
+        def done(summary: TaskSummary, task: Task) -> None:
+            summaries.append(summary)
+            counts.update(summary.counts)
+            bar.set_postfix({k: counts[k] for k in ("ok", "dropped", "failed")}, refresh=False)
+            bar.update(len(task.items))
+
+        if config.run.workers == 1 or len(tasks) <= 1:
+            try:
+                for task in tasks:
+                    done(execute_task(stage, str(run.root), config.to_dict(), task), task)
+            finally:
+                close_open_resources()
+            return summaries
+
+        remaining = list(tasks)
+        for _ in range(POOL_RESTARTS + 1):
+            remaining = _run_pool(stage, run, config, remaining, done)
+            if not remaining:
+                return summaries
+        raise RuntimeError(f"{stage.name}: the process pool broke {POOL_RESTARTS + 1} times; rerun to resume")
+    return summaries
+
+
+def _run_pool(stage, run, config, tasks, done) -> list[Task]:
+    """Run tasks on one pool; return those that did not finish because the pool broke."""
+    context = multiprocessing.get_context("spawn")
+    unfinished: list[Task] = []
+    with ProcessPoolExecutor(max_workers=config.run.workers, mp_context=context,
+                             initializer=_pool_initializer) as pool:
+        futures = {pool.submit(execute_task, stage, str(run.root), config.to_dict(), t): t for t in tasks}
+        pending = set(futures)
+        while pending:
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for future in finished:
+                try:
+                    done(future.result(), futures[future])
+                except BrokenProcessPool:
+                    unfinished.append(futures[future])
+    return unfinished

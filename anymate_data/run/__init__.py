@@ -1,0 +1,1 @@
+"""The run directory: layout, per-asset records, completion markers, atomic writes."""

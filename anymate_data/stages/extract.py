@@ -1,0 +1,88 @@
+"""extract: Blender workers turn each registered source file into a rig record (anymate_data/rig.py).
+
+Each process of the executor supervises one persistent Blender worker (anymate_data/workers/pool.py)
+that imports bpy once and handles many assets; the supervisor enforces the per-asset timeout and the
+worker's memory cap and replaces a worker that crashes. The rig is written by the worker itself,
+atomically, to `stages/extract/outputs/<id[:2]>/<id>.npz`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from anymate_data.config import Config
+from anymate_data.run.layout import UPSTREAM, RunDir
+from anymate_data.run.records import Record
+from anymate_data.run.tasks import WorkItem
+from anymate_data.stages.base import Stage, ok_records
+
+# Result keys of the worker's extract handler that go into the record's details.
+DETAIL_KEYS = ("counts", "fidelity", "warnings", "timings", "blender_version")
+
+
+def worker_config(config: Config):
+    from anymate_data.workers.pool import WorkerConfig
+
+    return WorkerConfig(
+        timeout_s=config.extract.timeout_s,
+        memory_limit_mb=config.extract.memory_limit_mb,
+        recycle_after=config.extract.recycle_after,
+    )
+
+
+class ExtractStage(Stage):
+    name = "extract"
+
+    def output_options(self, config: Config) -> dict:
+        return {"fidelity_tolerance": config.extract.fidelity_tolerance,
+                "fidelity_frames": config.extract.fidelity_frames}
+
+    def work_items(self, run: RunDir, config: Config) -> list[WorkItem]:
+        items = []
+        for record in ok_records(run, UPSTREAM["extract"]):
+            payload = {"source": record.output, "provenance": provenance_of(record)}
+            items.append(WorkItem(record.asset_id, record.output_hash or record.asset_id, payload))
+        return items
+
+    def open(self, run: RunDir, config: Config):
+        from anymate_data.workers.pool import WorkerPool
+
+        return WorkerPool(1, worker_config(config))
+
+    def close(self, pool) -> None:
+        pool.close()
+
+    def process(self, item: WorkItem, run: RunDir, config: Config, pool) -> Record:
+        source = run.absolute(item.payload["source"])
+        out = run.output_path(self.name, item.asset_id, ".npz")
+        log = run.log_path(self.name, item.asset_id)
+        log.parent.mkdir(parents=True, exist_ok=True)
+        log.unlink(missing_ok=True)
+        params = {
+            "path": str(source),
+            "asset_root": str(Path(source).parent),
+            "out": str(out),
+            "fidelity_tolerance": config.extract.fidelity_tolerance,
+            "fidelity_frames": config.extract.fidelity_frames,
+        }
+        job = pool.run("extract", params, str(log))
+        details = {k: job.result[k] for k in DETAIL_KEYS if k in (job.result or {})}
+        details["provenance"] = item.payload.get("provenance", {})
+        ok = job.status == "ok"
+        if not ok:
+            out.unlink(missing_ok=True)
+        return Record(
+            item.asset_id, self.name, job.status,
+            reason=job.reason, error=job.error,
+            output=run.relative(out) if ok else None,
+            output_hash=(job.result or {}).get("output_sha256") if ok else None,
+            seconds=job.seconds,
+            details=details,
+            log=job.log_tail or None,
+        )
+
+
+def provenance_of(record: Record) -> dict:
+    """What later stages and the shards carry about where an asset came from."""
+    keys = ("source", "license", "file_type", "file", "provenance", "fileIdentifier", "sha256", "repo", "commit")
+    return {k: record.details[k] for k in keys if k in record.details}

@@ -1,0 +1,86 @@
+"""What each stage of a run did so far: the `status` command's data.
+
+`fidelity` aggregates the LBS check of extract over the assets it checked: each asset contributes its
+maximum error over the checked keyframes (a fraction of its bounding-box diagonal); p50 / p99 / max are
+taken over those per-asset maxima.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+
+from anymate_data.run.layout import STAGE_ORDER, RunDir
+from anymate_data.stages.base import read_stage_records
+
+
+def stage_counts(records) -> dict:
+    statuses = Counter(r.status for r in records)
+    return {
+        "ok": statuses.get("ok", 0),
+        "dropped": statuses.get("dropped", 0),
+        "failed": statuses.get("failed", 0),
+        "reasons": dict(sorted(Counter(r.reason for r in records if r.reason).items())),
+    }
+
+
+def fidelity_summary(extract_records) -> dict:
+    errors = [
+        r.details["fidelity"]["max"]
+        for r in extract_records
+        if r.status == "ok" and r.details.get("fidelity", {}).get("checked")
+    ]
+    if not errors:
+        return {"checked": 0, "lbs_error_p50": None, "lbs_error_p99": None, "lbs_error_max": None}
+    values = np.asarray(errors, dtype=np.float64)
+    return {
+        "checked": len(errors),
+        "lbs_error_p50": float(np.percentile(values, 50)),
+        "lbs_error_p99": float(np.percentile(values, 99)),
+        "lbs_error_max": float(values.max()),
+    }
+
+
+def split_counts(filter_records) -> dict:
+    kept = [r for r in filter_records if r.status == "ok"]
+    splits = Counter(r.details.get("split") for r in kept)
+    return {
+        "train": splits.get("train", 0),
+        "test": splits.get("test", 0),
+        "small": sum(1 for r in kept if r.details.get("small")),
+    }
+
+
+def run_status(run: RunDir) -> dict:
+    run.require()
+    records = {stage: read_stage_records(run, stage) for stage in STAGE_ORDER}
+    meta = run.read_meta()
+    return {
+        "run": str(run.root),
+        "versions": meta.get("versions", {}),
+        "stages": {stage: stage_counts(recs) for stage, recs in records.items()},
+        "splits": split_counts(records["filter"]),
+        "fidelity": fidelity_summary(records["extract"]),
+    }
+
+
+def format_status(status: dict) -> str:
+    lines = [f"run {status['run']}"]
+    for stage, counts in status["stages"].items():
+        total = counts["ok"] + counts["dropped"] + counts["failed"]
+        if not total:
+            lines.append(f"  {stage:8s} not run")
+            continue
+        lines.append(f"  {stage:8s} {total:6d} assets: {counts['ok']} ok, {counts['dropped']} dropped, "
+                     f"{counts['failed']} failed")
+        for reason, n in sorted(counts["reasons"].items(), key=lambda kv: (-kv[1], kv[0])):
+            lines.append(f"             {n:6d}  {reason}")
+    fid = status["fidelity"]
+    if fid["checked"]:
+        lines.append(f"  fidelity {fid['checked']} animated assets checked: LBS error p50 {fid['lbs_error_p50']:.2e}, "
+                     f"p99 {fid['lbs_error_p99']:.2e}, max {fid['lbs_error_max']:.2e} (of bbox diagonal)")
+    sp = status["splits"]
+    if sp["train"] or sp["test"]:
+        lines.append(f"  splits   train {sp['train']}, test {sp['test']}, small {sp['small']}")
+    return "\n".join(lines)

@@ -1,0 +1,158 @@
+"""Records, tasks and resume on disk: the run directory's contract."""
+
+import json
+
+import pyarrow.parquet as pq
+import pytest
+
+from anymate_data.config import Config
+from anymate_data.errors import UserError
+from anymate_data.run.atomic import atomic_path, atomic_write_text
+from anymate_data.run.layout import RunDir, downstream_of
+from anymate_data.run.records import RECORD_SCHEMA, Record, read_records, write_records
+from anymate_data.run.tasks import Task, TaskStore, WorkItem, bucket_of, make_tasks
+from anymate_data.stages.base import Stage, execute_task, prepare_stage, read_stage_records
+
+
+def test_records_round_trip_with_the_documented_schema(tmp_path):
+    records = [
+        Record("b" * 64, "extract", "failed", reason="timeout", error="120 s", input_hash="x", seconds=1.5),
+        Record("a" * 64, "extract", "ok", input_hash="y", output_hash="z", details={"counts": {"bones": 3}}),
+    ]
+    path = tmp_path / "records.parquet"
+    write_records(path, records)
+    assert pq.read_schema(path).equals(RECORD_SCHEMA)
+    back = read_records(path)
+    assert [r.asset_id for r in back] == ["a" * 64, "b" * 64]  # sorted by id
+    assert back[0].details == {"counts": {"bones": 3}}
+    assert back[1].reason == "timeout" and back[1].seconds == 1.5
+
+
+def test_a_record_status_outside_ok_dropped_failed_is_refused():
+    with pytest.raises(ValueError):
+        Record("a", "extract", "skipped")
+
+
+def test_atomic_write_leaves_nothing_when_the_writer_fails(tmp_path):
+    target = tmp_path / "out.bin"
+    with pytest.raises(RuntimeError):
+        with atomic_path(target) as tmp:
+            tmp.write_bytes(b"half")
+            raise RuntimeError("crash")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_killed_writers_temporary_is_cleaned_by_the_next_write(tmp_path):
+    (tmp_path / ".tmp-out.txt.abc").write_text("left by a killed writer")
+    atomic_write_text(tmp_path / "out.txt", "done")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.txt"]
+
+
+def test_buckets_are_stable_when_assets_are_added():
+    ids = [f"{i:064x}" for i in range(200)]
+    before = {i: t.name for t in make_tasks("s", [WorkItem(i, "h") for i in ids], 16) for i in (x.asset_id for x in t.items)}
+    more = ids + [f"{i:064x}" for i in range(200, 400)]
+    after = {i: t.name for t in make_tasks("s", [WorkItem(i, "h") for i in more], 16) for i in (x.asset_id for x in t.items)}
+    assert all(after[i] == before[i] for i in ids)
+    assert len(set(after.values())) == 16
+    assert bucket_of(ids[0], 16) == bucket_of(ids[0], 16)
+
+
+def test_task_digest_depends_on_ids_and_input_hashes_not_order():
+    a, b = WorkItem("a", "1"), WorkItem("b", "2")
+    assert Task("s", "t", (a, b)).digest == Task("s", "t", (b, a)).digest
+    assert Task("s", "t", (a, b)).digest != Task("s", "t", (a, WorkItem("b", "3"))).digest
+
+
+class CountingStage(Stage):
+    """A stage of this test: records how often each asset was processed, in a file."""
+
+    name = "extract"
+
+    def __init__(self, log_path, fail_on=()):
+        self.log_path = str(log_path)
+        self.fail_on = set(fail_on)
+
+    def output_options(self, config):
+        return {"fidelity_frames": config.extract.fidelity_frames}
+
+    def work_items(self, run, config):
+        return []
+
+    def process(self, item, run, config, resources):
+        with open(self.log_path, "a") as handle:
+            handle.write(item.asset_id + "\n")
+        if item.asset_id in self.fail_on:
+            raise ZeroDivisionError("bug")
+        return Record(item.asset_id, self.name, "ok", output_hash=item.input_hash)
+
+
+def processed(log_path):
+    return log_path.read_text().split() if log_path.exists() else []
+
+
+def test_execute_task_reuses_journal_and_previous_records(tmp_path):
+    run = RunDir(tmp_path / "run")
+    log = tmp_path / "processed.txt"
+    stage = CountingStage(log)
+    items = tuple(WorkItem(f"id{i}", f"h{i}") for i in range(4))
+    task = Task("extract", "b00001", items)
+    store = TaskStore(run.task_dir("extract", task.name))
+    # An earlier attempt finished two assets before it died: their journal entries are reused.
+    for item in items[:2]:
+        store.journal(Record(item.asset_id, "extract", "ok", input_hash=item.input_hash))
+    summary = execute_task(stage, str(run.root), Config().to_dict(), task)
+    assert processed(log) == ["id2", "id3"]
+    assert summary.reused == 2 and summary.counts == {"ok": 4}
+    assert store.is_complete(task.digest) and not store.journal_dir.exists()
+    # One more asset in the same task: only it is processed.
+    bigger = Task("extract", "b00001", items + (WorkItem("id9", "h9"),))
+    assert not store.is_complete(bigger.digest)
+    execute_task(stage, str(run.root), Config().to_dict(), bigger)
+    assert processed(log) == ["id2", "id3", "id9"]
+    assert [r.asset_id for r in read_stage_records(run, "extract")] == ["id0", "id1", "id2", "id3", "id9"]
+
+
+def test_a_bug_on_one_asset_is_a_failed_record_and_is_retried_on_rerun(tmp_path):
+    run = RunDir(tmp_path / "run")
+    log = tmp_path / "processed.txt"
+    task = Task("extract", "b00002", (WorkItem("good", "1"), WorkItem("bad", "2")))
+    execute_task(CountingStage(log, fail_on={"bad"}), str(run.root), Config().to_dict(), task)
+    records = {r.asset_id: r for r in read_stage_records(run, "extract")}
+    assert records["good"].status == "ok"
+    assert records["bad"].status == "failed" and records["bad"].reason == "internal_error:ZeroDivisionError"
+    # internal errors are ours, not the asset's: the rerun of an incomplete task tries again
+    store = TaskStore(run.task_dir("extract", task.name))
+    assert ("bad", "2") not in store.reusable_records() and ("good", "1") in store.reusable_records()
+
+
+def test_an_asset_that_keeps_killing_the_run_ends_failed(tmp_path):
+    run = RunDir(tmp_path / "run")
+    log = tmp_path / "processed.txt"
+    task = Task("extract", "b00003", (WorkItem("killer", "1"),))
+    store = TaskStore(run.task_dir("extract", task.name))
+    for _ in range(Config().extract.max_attempts):
+        store.begin_attempt("killer")  # attempts that a SIGKILL cut short
+    execute_task(CountingStage(log), str(run.root), Config().to_dict(), task)
+    (record,) = read_stage_records(run, "extract")
+    assert record.status == "failed" and record.reason == "crashed:run"
+    assert processed(log) == []
+
+
+def test_changed_output_options_are_refused_then_force_invalidates_downstream(tmp_path):
+    run = RunDir(tmp_path / "run")
+    stage = CountingStage(tmp_path / "log")
+    prepare_stage(stage, run, Config(), force=False)
+    run.stage_dir("filter").mkdir(parents=True)
+    prepare_stage(stage, run, Config(), force=False)  # same options: fine
+    changed = Config(extract=type(Config().extract)(fidelity_frames=7))
+    with pytest.raises(UserError, match="fidelity_frames.*--force.*filter"):
+        prepare_stage(stage, run, changed, force=False)
+    prepare_stage(stage, run, changed, force=True)
+    assert not run.stage_dir("filter").exists()
+    assert json.loads(run.stage_json("extract").read_text())["options"] == {"fidelity_frames": 7}
+
+
+def test_downstream_order():
+    assert downstream_of("ingest") == ["extract", "filter", "shard"]
+    assert downstream_of("filter") == ["shard"]
