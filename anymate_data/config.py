@@ -60,10 +60,39 @@ class ExtractSection:
 
 
 @dataclasses.dataclass(frozen=True)
+class FilterSection:
+    """The paper's defaults. Count bounds are strict and apply to counts after pruning."""
+
+    min_vertices: int = 128  # keep V > min_vertices
+    max_vertices: int = 65535  # keep V < max_vertices
+    min_bones: int = 8  # keep B > min_bones
+    max_bones: int = 64  # keep B < max_bones
+    # Drop when more than this fraction of the bone sample points lies outside the mesh.
+    max_outside_ratio: float = 0.7
+    bone_samples: int = 8
+    # Triage: more than this fraction of vertices without any weight.
+    max_unweighted_fraction: float = 0.05
+    # Triage: more than this fraction of weighted vertices whose original weights summed below
+    # `low_weight_sum` (the file's weights were not meant to be normalized away).
+    low_weight_sum: float = 0.9
+    max_low_weight_fraction: float = 0.5
+    # Triage: more than this fraction of bones with (near) zero length.
+    max_zero_length_fraction: float = 0.5
+    drop_lbs_mismatch: bool = True
+    # Near-duplicate skeletons: symmetric Chamfer distance between normalized joint sets.
+    duplicate_threshold: float = 0.02
+    # Split: fraction of test assets by id hash (the paper's 5.6K of 230K); optional fixed test ids.
+    test_fraction: float = 0.024
+    test_list: str | None = None
+    small_sources: tuple[str, ...] = ("sketchfab",)
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     run: RunSection = RunSection()
     sources: SourcesSection = SourcesSection()
     extract: ExtractSection = ExtractSection()
+    filter: FilterSection = FilterSection()
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -6,7 +6,6 @@ import dataclasses
 from collections import Counter
 
 from anymate_data.config import Config
-from anymate_data.errors import UserError
 from anymate_data.run.layout import RunDir
 from anymate_data.stages.base import Stage, plan_tasks, prepare_stage, read_stage_records
 
@@ -31,10 +30,13 @@ def run_stage(stage: Stage, run: RunDir, config: Config, force: bool = False, qu
     prepare_stage(stage, run, config, force)
     tasks, pending = plan_tasks(stage, run, config)
     if config.run.executor == "ray":
-        raise UserError("the ray executor is not built yet; use --executor local")
-    from anymate_data.executors.local import run_tasks_local
+        from anymate_data.executors.ray import run_tasks_ray
 
-    run_tasks_local(stage, run, config, pending, quiet=quiet)
+        run_tasks_ray(stage, run, config, pending, quiet=quiet)
+    else:
+        from anymate_data.executors.local import run_tasks_local
+
+        run_tasks_local(stage, run, config, pending, quiet=quiet)
     wanted = {item.asset_id for task in tasks for item in task.items}
     records = [r for r in read_stage_records(run, stage.name) if r.asset_id in wanted]
     return StageResult(

@@ -86,12 +86,13 @@ def ingest(
     source: Annotated[str, typer.Option("--source", help="Source name recorded with each asset.")] = "local",
     license: Annotated[str, typer.Option("--license", help="License recorded with each asset.")] = "unknown",
     workers: Workers = None,
+    executor: Executor = None,
     config: ConfigOpt = None,
     force: Force = False,
     json_out: Json = False,
 ):
     """Register local files and folders (a .gltf with its sidecars) as source assets; id = sha256."""
-    commands.ingest(run, paths, source, license, workers=workers, config=config, force=force, json_out=json_out)
+    commands.ingest(run, paths, source, license, workers=workers, executor=executor, config=config, force=force, json_out=json_out)
 
 
 @app.command(epilog="Example: anymate-data extract runs/demo --workers 2 --timeout 120")
@@ -117,7 +118,7 @@ def extract(
 def filter_(run: RunArg, workers: Workers = None, executor: Executor = None, config: ConfigOpt = None,
             force: Force = False, json_out: Json = False):
     """Counts, skeleton-inside-mesh ratio, quality triage, near-duplicate skeletons, deterministic split."""
-    raise StageNotBuilt("filter is not built yet")
+    commands.filter_(run, workers=workers, executor=executor, config=config, force=force, json_out=json_out)
 
 
 @app.command(epilog="Example: anymate-data shard runs/demo")

@@ -41,10 +41,11 @@ def report(result: StageResult, json_out: bool) -> None:
             say(f"  {n:5d}  {reason}")
 
 
-def ingest(run_path, paths, source, license, workers=None, config=None, force=False, json_out=False):
+def ingest(run_path, paths, source, license, workers=None, executor=None, config=None, force=False,
+           json_out=False):
     from anymate_data.stages.ingest import IngestStage
 
-    run, cfg = open_run(run_path, config, run_overrides(workers), "ingest")
+    run, cfg = open_run(run_path, config, run_overrides(workers, executor), "ingest")
     stage = IngestStage([str(p) for p in paths], source=source, license=license)
     report(run_stage(stage, run, cfg, force=force, quiet=is_quiet() or json_out), json_out)
 
@@ -59,6 +60,22 @@ def extract(run_path, workers=None, timeout=None, memory_limit=None, executor=No
     result = run_stage(ExtractStage(), run, cfg, force=force, quiet=is_quiet() or json_out)
     record_blender_version(run, cfg)
     report(result, json_out)
+
+
+def filter_(run_path, workers=None, executor=None, config=None, force=False, json_out=False):
+    from anymate_data.stages.filter import FilterStage
+    from anymate_data.stages.measure import MeasureStage
+
+    run, cfg = open_run(run_path, config, run_overrides(workers, executor), "filter")
+    run.require()
+    quiet = is_quiet() or json_out
+    measured = run_stage(MeasureStage(), run, cfg, force=force, quiet=quiet)
+    decided = run_stage(FilterStage(), run, cfg, force=force, quiet=quiet)
+    if json_out:
+        emit_json({"measure": dataclasses.asdict(measured), "filter": dataclasses.asdict(decided)})
+    else:
+        report(measured, False)
+        report(decided, False)
 
 
 def record_blender_version(run: RunDir, config: Config) -> None:
