@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from anymate_data.errors import UserError
+from anymate_data.fetch.options import FetchSection  # defined beside the fetch stage; imports nothing of ours
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,11 +89,22 @@ class FilterSection:
 
 
 @dataclasses.dataclass(frozen=True)
+class ShardSection:
+    points: int = 8192  # surface samples per sample row
+    seed: int = 0  # with the asset id, seeds each asset's sampling
+    max_poses: int = 3  # keyframe poses added per training asset
+    min_pose_variation: float = 0.05  # normalized units; see anymate_data/geometry/poses.py
+    rows_per_shard: int = 256
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     run: RunSection = RunSection()
     sources: SourcesSection = SourcesSection()
     extract: ExtractSection = ExtractSection()
     filter: FilterSection = FilterSection()
+    shard: ShardSection = ShardSection()
+    fetch: FetchSection = FetchSection()
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -151,7 +163,20 @@ def load_recipe(path: Path) -> dict[str, Any]:
     for entry in data.get("sources", {}).get("ingest", []):
         if "path" in entry and not Path(entry["path"]).is_absolute():
             entry["path"] = str((path.parent / entry["path"]).resolve())
+    fetch = data.get("fetch", {})
+    for key in ("mirror", "id_list", "temp_dir"):
+        if isinstance(fetch.get(key), str):
+            fetch[key] = _relative_to(path, fetch[key])
+    if isinstance(fetch.get("annotations"), list):
+        fetch["annotations"] = [_relative_to(path, p) for p in fetch["annotations"]]
     return data
+
+
+def _relative_to(recipe: Path, value: str) -> str:
+    """A path in a recipe is relative to the recipe's folder (`~` and absolute paths stay as they are)."""
+    if value.startswith("~") or Path(value).is_absolute():
+        return value
+    return str((recipe.parent / value).resolve())
 
 
 def merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:

@@ -67,9 +67,9 @@ def uris_in_document(document: dict) -> list[str]:
             uri = node.get("uri")
             if isinstance(uri, str):
                 uris.append(uri)
-            stack.extend(reversed(list(node.values())))
+            stack.extend(value for value in reversed(node.values()) if isinstance(value, (dict, list)))
         elif isinstance(node, list):
-            stack.extend(reversed(node))
+            stack.extend(value for value in reversed(node) if isinstance(value, (dict, list)))
     return uris
 
 
@@ -83,10 +83,10 @@ def importer_relative_path(uri: str) -> str:
     return os.path.normpath(unquote(uri.replace("\\", "/")))
 
 
-def check_gltf_references(path: Path, asset_root: Path) -> list[str]:
+def check_gltf_references(path: Path, asset_root: Path, document: dict | None = None) -> list[str]:
     """Reject a glTF whose URIs would make the importer read anything but regular files in `asset_root`.
 
-    Returns the sidecar files the document names, as POSIX paths relative to `asset_root`, without
+    `document` is the file's parsed JSON when the caller has it already (else it is read here). Returns the sidecar files the document names, as POSIX paths relative to `asset_root`, without
     duplicates, in document order (the ingest stage copies them beside the main file). Raises
     AssetFailed("external_uri_rejected") naming the first offending URI.
     """
@@ -94,7 +94,9 @@ def check_gltf_references(path: Path, asset_root: Path) -> list[str]:
     root = os.path.realpath(asset_root)
     folder = os.path.dirname(os.path.abspath(path))
     sidecars: list[str] = []
-    for uri in gltf_references(path):
+    if document is None:
+        document = read_gltf_document(path)
+    for uri in uris_in_document(document):
         if is_inline_data_uri(uri):
             continue
         relative = _checked_relative_path(uri)

@@ -37,6 +37,7 @@ def run_stage(stage: Stage, run: RunDir, config: Config, force: bool = False, qu
         from anymate_data.executors.local import run_tasks_local
 
         run_tasks_local(stage, run, config, pending, quiet=quiet)
+    stage.finalize(run, config)
     wanted = {item.asset_id for task in tasks for item in task.items}
     records = [r for r in read_stage_records(run, stage.name) if r.asset_id in wanted]
     return StageResult(

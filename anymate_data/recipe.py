@@ -1,7 +1,7 @@
 """`run`: every stage of a recipe in order, resuming where an earlier run stopped.
 
-Sources first (synthesized assets, local folders, later Objaverse-XL), then extract; the stages that
-are not built yet are named and skipped, so the recipe grows with the pipeline.
+Sources first (Objaverse-XL or a mirror of it, synthesized assets, local folders), then extract,
+measure, filter, shard, validate and the report; stages not built yet are named and skipped.
 """
 
 from __future__ import annotations
@@ -13,13 +13,23 @@ from anymate_data.pipeline import run_stage
 from anymate_data.run.layout import RunDir
 from anymate_data.status import format_status, run_status
 
-NOT_BUILT_YET = ("fetch", "filter", "shard", "validate", "stats", "train")
+NOT_BUILT_YET = ("train",)
 
 
 def run_all(run: RunDir, config: Config, force: bool = False, quiet: bool = False, say=print) -> None:
+    from anymate_data.report.stats import write_report
+    from anymate_data.shards.validate import validate_shards
     from anymate_data.stages.extract import ExtractStage
+    from anymate_data.stages.filter import FilterStage
     from anymate_data.stages.ingest import IngestStage
+    from anymate_data.stages.measure import MeasureStage
+    from anymate_data.stages.shard import ShardStage
 
+    fetch = config.fetch
+    if fetch.mirror or fetch.annotations or fetch.id_list:
+        from anymate_data.stages.fetch import run_fetch
+
+        say(run_fetch(run, config, quiet=quiet).stage.line())
     synth = config.sources.synth
     if synth.count:
         from anymate_data.synth.make import make_assets
@@ -28,16 +38,17 @@ def run_all(run: RunDir, config: Config, force: bool = False, quiet: bool = Fals
         summary = make_assets(folder, count=synth.count, seed=synth.seed, formats=tuple(synth.formats),
                               plants=dict(synth.plants), workers=config.run.workers, quiet=quiet)
         say(f"synth: {summary['written']} assets in {folder}")
-        result = run_stage(IngestStage([str(folder)], synth.source, synth.license), run, config, quiet=quiet)
-        say(result.line())
+        say(run_stage(IngestStage([str(folder)], synth.source, synth.license), run, config, quiet=quiet).line())
     for entry in config.sources.ingest:
-        stage = IngestStage([entry.path], entry.source, entry.license)
-        say(run_stage(stage, run, config, quiet=quiet).line())
-    result = run_stage(ExtractStage(), run, config, force=force, quiet=quiet)
-    say(result.line())
+        say(run_stage(IngestStage([entry.path], entry.source, entry.license), run, config, quiet=quiet).line())
+    for stage in (ExtractStage(), MeasureStage(), FilterStage(), ShardStage()):
+        say(run_stage(stage, run, config, force=force, quiet=quiet).line())
+    validation = validate_shards(run.shards)
+    say(f"validate: {validation['shards']} shards, {validation['rows']} rows: "
+        f"{'ok' if validation['ok'] else 'NOT OK: ' + '; '.join(validation['errors'][:5])}")
+    report = write_report(run)
     for name in NOT_BUILT_YET:
         say(f"{name}: not built yet, skipped")
     say("")
     say(format_status(run_status(run)))
-    say(f"\noutputs: records under {Path(run.root) / 'stages'}, rig records under "
-        f"{run.stage_dir('extract') / 'outputs'}; `anymate-data status {run.root} --json` for the counts")
+    say(f"\noutputs: shards {run.shards} (index.json), report {report}, records under {Path(run.root) / 'stages'}")

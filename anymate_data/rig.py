@@ -112,7 +112,7 @@ class Rig:
     def to_arrays(self) -> dict[str, np.ndarray]:
         arrays = {}
         for name, dtype in ARRAY_DTYPES.items():
-            arrays[name] = np.ascontiguousarray(getattr(self, name), dtype=dtype)
+            arrays[name] = np.array(getattr(self, name), dtype=dtype, order="C")  # keeps 0-d scale 0-d
         for name in STRING_ARRAYS:
             arrays[name] = np.asarray([str(s) for s in getattr(self, name)], dtype=np.str_)
         meta = dict(self.meta, rig_format_version=RIG_FORMAT_VERSION)

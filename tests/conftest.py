@@ -51,3 +51,20 @@ def cli(*args: str, env: dict | None = None, timeout: float = 600, check: bool =
     if check and proc.returncode != 0:
         raise AssertionError(f"anymate-data {' '.join(args)} exited {proc.returncode}:\n{proc.stderr}")
     return proc
+
+
+_EXIT_STATUS = {"code": 0}
+
+
+def pytest_sessionfinish(session, exitstatus):
+    _EXIT_STATUS["code"] = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    # bpy, once imported into this process, can deadlock in its C++ teardown at interpreter exit when
+    # process pools were used (seen with bpy 4.5): everything is reported by now, so leave at once.
+    if "bpy" in sys.modules:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_EXIT_STATUS["code"])

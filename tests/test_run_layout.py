@@ -154,5 +154,5 @@ def test_changed_output_options_are_refused_then_force_invalidates_downstream(tm
 
 
 def test_downstream_order():
-    assert downstream_of("ingest") == ["extract", "filter", "shard"]
+    assert downstream_of("ingest") == ["extract", "measure", "filter", "shard"]
     assert downstream_of("filter") == ["shard"]

@@ -73,9 +73,11 @@ def fetch(
     executor: Executor = None,
     config: ConfigOpt = None,
     force: Force = False,
+    json_out: Json = False,
 ):
     """Select rigged fbx/dae/gltf/glb candidates from Objaverse-XL and download them, sha256 verified."""
-    raise StageNotBuilt("fetch is not built yet: register local files with `anymate-data ingest` for now")
+    commands.fetch(run, annotations, limit, workers=workers, executor=executor, config=config, force=force,
+                   json_out=json_out)
 
 
 @app.command(epilog="Example: anymate-data ingest runs/studio ~/library/characters --source studio --license CC-BY-4.0")
@@ -125,7 +127,7 @@ def filter_(run: RunArg, workers: Workers = None, executor: Executor = None, con
 def shard(run: RunArg, workers: Workers = None, executor: Executor = None, config: ConfigOpt = None,
           force: Force = False, json_out: Json = False):
     """Tail repair, keyframe augmentation, 8192-point samples, Parquet shards under RUN/shards/."""
-    raise StageNotBuilt("shard is not built yet")
+    commands.shard(run, workers=workers, executor=executor, config=config, force=force, json_out=json_out)
 
 
 @app.command("run", epilog="Example: anymate-data run runs/demo --config pipelines/demo.toml")
@@ -145,13 +147,13 @@ def run_(
 def validate(path: Annotated[Path, typer.Argument(help="A run directory or a shards directory.")],
              json_out: Json = False):
     """Check shards against the schema and the dataset's invariants; non-zero exit when not ok."""
-    raise StageNotBuilt("validate is not built yet (it comes with the shard stage)")
+    return commands.validate(path, json_out=json_out)
 
 
 @app.command(epilog="Example: anymate-data stats runs/demo")
 def stats(run: RunArg):
     """Write an HTML report: funnel, vertex/bone histograms, splits, preview images."""
-    raise StageNotBuilt("stats is not built yet")
+    commands.stats(run)
 
 
 @app.command(epilog="Example: anymate-data status runs/demo --json")

@@ -41,6 +41,22 @@ def report(result: StageResult, json_out: bool) -> None:
             say(f"  {n:5d}  {reason}")
 
 
+def fetch(run_path, annotations=None, limit=None, workers=None, executor=None, config=None, force=False,
+          json_out=False):
+    from anymate_data.stages.fetch import run_fetch
+
+    overrides = run_overrides(workers, executor)
+    overrides["fetch"] = {
+        "annotations": [str(Path(p).expanduser().resolve()) for p in annotations] if annotations else None,
+        "limit": limit,
+    }
+    run, cfg = open_run(run_path, config, overrides, "fetch")
+    result = run_fetch(run, cfg, force=force, quiet=is_quiet() or json_out)
+    if not json_out:
+        say(f"fetch: {result.candidates} candidates, {len(result.downloads.to_download)} downloaded by this call")
+    report(result.stage, json_out)
+
+
 def ingest(run_path, paths, source, license, workers=None, executor=None, config=None, force=False,
            json_out=False):
     from anymate_data.stages.ingest import IngestStage
@@ -76,6 +92,38 @@ def filter_(run_path, workers=None, executor=None, config=None, force=False, jso
     else:
         report(measured, False)
         report(decided, False)
+
+
+def shard(run_path, workers=None, executor=None, config=None, force=False, json_out=False):
+    from anymate_data.stages.shard import ShardStage
+
+    run, cfg = open_run(run_path, config, run_overrides(workers, executor), "shard")
+    result = run_stage(ShardStage(), run, cfg, force=force, quiet=is_quiet() or json_out)
+    report(result, json_out)
+    if not json_out:
+        say(f"shards: {run.shards}")
+
+
+def validate(path, json_out=False) -> int:
+    """Exit code 1 when the shards are not valid (for CI)."""
+    from anymate_data.shards.validate import validate_shards
+
+    if not Path(path).exists():
+        raise UserError(f"no such file or folder: {path}")
+    result = validate_shards(Path(path))
+    if json_out:
+        emit_json(result)
+    else:
+        say(f"validate: {result['shards']} shards, {result['rows']} rows: {'ok' if result['ok'] else 'NOT OK'}")
+        for line in result["errors"]:
+            say(f"  {line}")
+    return 0 if result["ok"] else 1
+
+
+def stats(run_path):
+    from anymate_data.report.stats import write_report
+
+    say(f"report: {write_report(RunDir(run_path))}")
 
 
 def record_blender_version(run: RunDir, config: Config) -> None:

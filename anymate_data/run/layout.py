@@ -31,9 +31,10 @@ from anymate_data import __version__
 from anymate_data.errors import UserError
 from anymate_data.run.atomic import atomic_write_json
 
-STAGE_ORDER = ("fetch", "ingest", "extract", "filter", "shard")
-# Stages whose records feed a stage; `fetch` and `ingest` both register source assets.
-UPSTREAM = {"extract": ("fetch", "ingest"), "filter": ("extract",), "shard": ("filter",)}
+STAGE_ORDER = ("fetch", "ingest", "extract", "measure", "filter", "shard")
+# Stages whose records feed a stage; `fetch` and `ingest` both register source assets. `measure`
+# computes per asset what `filter` decides on (the `filter` command runs both).
+UPSTREAM = {"extract": ("fetch", "ingest"), "measure": ("extract",), "filter": ("measure",), "shard": ("filter",)}
 
 
 def downstream_of(stage: str) -> list[str]:
@@ -54,7 +55,8 @@ class RunDir:
     """Paths inside one run directory."""
 
     def __init__(self, root: Path):
-        self.root = Path(root)
+        # Absolute: Blender workers run in directories of their own.
+        self.root = Path(root).absolute()
 
     # --- layout ---
     @property

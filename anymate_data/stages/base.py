@@ -47,6 +47,9 @@ class Stage:
     def process(self, item: WorkItem, run: RunDir, config: Config, resources: Any) -> Record:
         raise NotImplementedError
 
+    def finalize(self, run: RunDir, config: Config) -> None:
+        """Runs once after every task is complete (e.g. packing shards from per-asset outputs)."""
+
 
 @dataclasses.dataclass
 class TaskSummary:

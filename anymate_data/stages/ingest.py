@@ -15,6 +15,7 @@ from pathlib import Path
 
 from anymate_data.config import Config
 from anymate_data.errors import AssetFailed, UserError
+from anymate_data.hashing import sha256_file
 from anymate_data.run.atomic import atomic_dir
 from anymate_data.run.layout import RunDir
 from anymate_data.run.records import Record
@@ -23,14 +24,6 @@ from anymate_data.stages.base import Stage, read_stage_records
 
 ASSET_EXTENSIONS = (".fbx", ".dae", ".gltf", ".glb")
 MAX_FILE_BYTES = 1 << 30
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def find_asset_files(paths: list[str]) -> tuple[list[Path], list[tuple[Path, str]]]:
@@ -106,7 +99,13 @@ class IngestStage(Stage):
         if source.suffix.lower() in (".gltf", ".glb"):
             from anymate_data.gltf_refs import check_gltf_references
 
-            sidecars = check_gltf_references(source, source.parent)
+            try:
+                sidecars = check_gltf_references(source, source.parent)
+            except AssetFailed as failure:
+                if failure.reason == "external_uri_rejected":
+                    raise  # never copy what the file points at outside its folder
+                # A document too broken to list its sidecars is registered alone; extract then records
+                # the importer's own error for it.
         destination = run.source_dir(item.asset_id)
         with atomic_dir(destination) as tmp:
             shutil.copyfile(source, tmp / source.name)

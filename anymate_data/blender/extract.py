@@ -1,0 +1,299 @@
+"""The `extract` handler: one asset file -> one rig record (anymate_data.rig), inside a Blender worker.
+
+params: `path` (the main file), `asset_root` (the folder the asset may read), `out` (the rig .npz to
+write), `fidelity_tolerance` (default 1e-4: an LBS max error above it adds the warning `lbs_mismatch`;
+the asset stays ok), `fidelity_frames` (default 3 keyframe poses checked), `expected_counts` (optional
+`{"vertices": int}` that an upstream stage knows; a mesh far smaller than that is truncated).
+
+Returns counts, fidelity, warnings, timings, blender_version, output_sha256 (JSON-serializable).
+
+How an asset ends when there is no rig to write. The rule: a valid file that simply holds no rig is
+*dropped* (it does not belong in the dataset); a file the importer could not read whole, or read
+wrongly, is *failed* (something is broken, and a person may want to look).
+
+| reason | outcome | when |
+|---|---|---|
+| unsupported_format | failed | not .fbx / .glb / .gltf / .dae |
+| external_uri_rejected | failed | a glTF URI that is not inline data or a regular file inside asset_root |
+| ascii_fbx, unsupported_fbx_version | failed | FBX that Blender cannot read (text, older than 7.1) |
+| import_error | failed | the importer raised, or the file is malformed / truncated |
+| empty_scene | failed | the importer "finished" but made no object (e.g. XML that is not Collada) |
+| mesh_truncated | failed | far fewer vertices than the file declares (corrupted Draco: 5 of 3538) |
+| skin_unbound | failed | vertex groups name bones but no Armature modifier binds them (Collada) |
+| non_finite_geometry | failed | NaN or infinite coordinates |
+| no_armature | dropped | no armature with bones (a static mesh) |
+| no_skinned_mesh | dropped | armature(s) but no mesh deformed by or parented to a bone |
+| no_vertex_groups | dropped | the Armature modifier has no vertex groups to use (a bare skeleton) |
+| no_skin_weights | dropped | vertex groups exist but no vertex carries deform weight |
+| no_faces, degenerate_mesh | dropped | nothing to sample a surface from, or a zero-size mesh |
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import time
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+from anymate_data.blender import file_facts
+from anymate_data.blender.fidelity import check_fidelity
+from anymate_data.blender.importers import ImportedAsset, import_asset
+from anymate_data.blender.scene import (
+    ArmatureAction,
+    RestGeometry,
+    SceneRig,
+    armature_actions,
+    armature_modifiers,
+    asset_objects,
+    classify_scene,
+    enter_rest_state,
+    go_to_frame,
+    parts_hidden,
+    posed,
+    read_rest_state,
+    rest_weight_warnings,
+    skinning_matrices,
+    to_world,
+)
+from anymate_data.errors import AssetDropped, AssetFailed
+from anymate_data.geometry.skinning import affine_inverse, normalize_skin_weights, prune_unweighted_bones
+from anymate_data.rig import Rig, write_rig
+
+DEFAULT_FIDELITY_TOLERANCE = 1e-4
+DEFAULT_FIDELITY_FRAMES = 3
+# A mesh with fewer than this fraction of the declared vertices was cut short by the importer.
+# (The importer keeps only vertices that faces use, so a valid file can fall a little short.)
+TRUNCATION_RATIO = 0.25
+# An action whose skinning matrices all stay this close to identity (normalized space) moves nothing.
+STILL_TOLERANCE = 1e-5
+# Original weight sums this far from 1 mean the file's weights were not normalized (a triage hint).
+UNNORMALIZED_TOLERANCE = 1e-3
+
+
+def extract_asset(params: dict) -> dict:
+    """Import `params["path"]`, write its rig to `params["out"]`, return the summary (see module doc)."""
+    tolerance = float(params.get("fidelity_tolerance", DEFAULT_FIDELITY_TOLERANCE))
+    n_checks = int(params.get("fidelity_frames", DEFAULT_FIDELITY_FRAMES))
+    imported = import_asset(Path(params["path"]), Path(params["asset_root"]))
+
+    started = time.perf_counter()
+    scene = bpy.context.scene
+    check_not_truncated(imported, scene, params.get("expected_counts") or {})
+    scene_rig = classify_scene(scene)
+    animations = armature_actions(scene_rig)
+    enter_rest_state(scene, scene_rig)
+    rest = read_rest_state(scene_rig)
+    rig, built = build_rig(scene, scene_rig, rest, animations, imported)
+    extract_s = time.perf_counter() - started
+
+    started = time.perf_counter()
+    fidelity = check_fidelity(scene, scene_rig, built.animations, built.pose_frames, rig, n_checks)
+    fidelity_s = time.perf_counter() - started
+
+    warnings = set(scene_rig.warnings) | set(built.warnings)
+    if imported.error_lines:
+        warnings.add("importer_errors")
+    if fidelity["checked"] and fidelity["max"] > tolerance:
+        warnings.add("lbs_mismatch")
+    summary = {
+        "counts": built.counts,
+        "fidelity": fidelity,
+        "warnings": sorted(warnings),
+        "timings": {"import_s": imported.import_s, "extract_s": extract_s, "fidelity_s": fidelity_s},
+        "blender_version": bpy.app.version_string,
+        "source": {"format": imported.format, "file": imported.path.name},
+        "importer_errors": imported.error_lines,
+    }
+    rig.meta = dict(summary)
+    data = write_rig(Path(params["out"]), rig)
+    return dict(summary, output_sha256=hashlib.sha256(data).hexdigest())
+
+
+def check_not_truncated(imported: ImportedAsset, scene, expected_counts: dict) -> None:
+    """AssetFailed("mesh_truncated") when the scene's meshes hold far fewer vertices than declared."""
+    declared = int(expected_counts.get("vertices") or 0)
+    if imported.gltf_document is not None:
+        declared = max(declared, file_facts.declared_gltf_vertices(imported.gltf_document))
+    if declared <= 0:
+        return
+    present = sum(len(obj.data.vertices) for obj in asset_objects(scene) if obj.type == "MESH")
+    if present < TRUNCATION_RATIO * declared:
+        raise AssetFailed("mesh_truncated", f"{present} vertices imported, the file declares {declared}")
+
+
+@dataclasses.dataclass
+class BuiltRig:
+    """What build_rig learned besides the rig: counts, warnings, and the poses' exact sources."""
+
+    counts: dict = dataclasses.field(default_factory=dict)
+    warnings: set[str] = dataclasses.field(default_factory=set)
+    animations: list[ArmatureAction] = dataclasses.field(default_factory=list)  # what pose_action indexes
+    pose_frames: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # (K,) float64
+
+
+def build_rig(
+    scene, scene_rig: SceneRig, rest: RestGeometry, animations: list[ArmatureAction], imported: ImportedAsset
+) -> tuple[Rig, BuiltRig]:
+    """Normalize, weight, prune and pose: the Rig of anymate_data.rig (meta is filled in later)."""
+    built = BuiltRig()
+    built.warnings.update(rest_weight_warnings(scene_rig))
+    vertices = rest.vertices
+    if not np.isfinite(vertices).all():
+        raise AssetFailed("non_finite_geometry", "the rest mesh has NaN or infinite coordinates")
+    if rest.faces.shape[0] == 0:
+        raise AssetDropped("no_faces", "the skinned meshes have no faces")
+    center, scale = normalization(vertices)
+    to_normalized = normalization_matrix(center, scale)
+
+    n_vertices = vertices.shape[0]
+    indptr, weight_bones, weight_values, sums = normalize_skin_weights(
+        rest.weight_vertex, rest.weight_bone, rest.weight_value, n_vertices
+    )
+    if weight_bones.size == 0:
+        raise AssetDropped("no_skin_weights", "no vertex carries weight on a deform bone")
+    weighted = np.diff(indptr) > 0
+    if np.any(np.abs(sums[weighted] - 1.0) > UNNORMALIZED_TOLERANCE):
+        built.warnings.add("weights_not_normalized")
+
+    parents = np.concatenate(
+        [np.where(a.parents >= 0, a.parents + a.offset, -1) for a in scene_rig.armatures]
+    )
+    used = np.zeros(scene_rig.n_bones, dtype=bool)
+    used[weight_bones] = True
+    kept, kept_parents = prune_unweighted_bones(parents, used)
+    new_index = np.full(scene_rig.n_bones, -1, dtype=np.int64)
+    new_index[kept] = np.arange(kept.size)
+
+    names = bone_names(scene_rig, imported, kept, built.warnings)
+    heads = np.concatenate([to_world(a.rest_world, a.heads) for a in scene_rig.armatures])[kept]
+    tails = np.concatenate([to_world(a.rest_world, a.tails) for a in scene_rig.armatures])[kept]
+    rest_frames = np.concatenate([a.rest_world @ a.matrix_local for a in scene_rig.armatures])[kept]
+
+    poses, pose_action, pose_frame, moving, representable = sample_poses(
+        scene, scene_rig, animations, kept, to_normalized
+    )
+    if not representable:
+        built.warnings.add("object_motion_not_representable")
+    built.animations = moving
+    built.pose_frames = pose_frame
+
+    rig = Rig(
+        vertices=(vertices - center) * scale,
+        faces=rest.faces,
+        weight_indptr=indptr,
+        weight_bones=new_index[weight_bones],
+        weight_values=weight_values,
+        weight_sums_original=sums,
+        bone_names=np.asarray(names, dtype=np.str_),
+        bone_heads=(heads - center) * scale,
+        bone_tails=(tails - center) * scale,
+        bone_parents=kept_parents,
+        bone_deform=np.ones(kept.size, dtype=bool),  # every kept bone carries weight (the rest are pruned)
+        bone_rest_matrices=to_normalized @ rest_frames,
+        pose_matrices=poses,
+        pose_action=pose_action,
+        pose_frame=pose_frame,
+        action_names=np.asarray([a.action.name for a in moving], dtype=np.str_),
+        center=center,
+        scale=np.float64(scale),
+    )
+    # The rig stores float32: from here on, work with what a reader of the record gets.
+    rig = Rig(**{name: value for name, value in rig.to_arrays().items() if name != "meta_json"})
+    built.counts = {
+        "vertices": n_vertices,
+        "faces": int(rest.faces.shape[0]),
+        "bones_before_pruning": scene_rig.n_bones,
+        "bones": int(kept.size),
+        "actions": len(moving),
+        "keyframes": int(poses.shape[0]),
+        "meshes_merged": len(scene_rig.parts),
+        "loose_parts_dropped": scene_rig.loose_parts,
+        "unweighted_vertices": int(n_vertices - weighted.sum()),
+        "armatures": len(scene_rig.armatures),
+    }
+    return rig, built
+
+
+def normalization(vertices: np.ndarray) -> tuple[np.ndarray, float]:
+    """Center (3,) float64 of the bounding box and the uniform scale that fits it in [-1, 1]."""
+    low, high = vertices.min(axis=0), vertices.max(axis=0)
+    half_extent = float((high - low).max()) / 2.0
+    if not half_extent > 0:
+        raise AssetDropped("degenerate_mesh", "the mesh has zero size")
+    return (low + high) / 2.0, 1.0 / half_extent
+
+
+def normalization_matrix(center: np.ndarray, scale: float) -> np.ndarray:
+    """(4, 4) float64 N with N @ [x, 1] = [(x - center) * scale, 1]."""
+    matrix = np.eye(4) * scale
+    matrix[3, 3] = 1.0
+    matrix[:3, 3] = -center * scale
+    return matrix
+
+
+def bone_names(scene_rig: SceneRig, imported: ImportedAsset, kept: np.ndarray, warnings: set) -> list[str]:
+    """Kept bones' names: the file's originals where Blender cut them, unique across armatures."""
+    names = [name for armature in scene_rig.armatures for name in armature.names]
+    if file_facts.may_be_cut(names):
+        file_names = file_facts.file_node_names(imported.path, imported.format, imported.gltf_document)
+        recovered = file_facts.recover_long_names(names, file_names)
+        if recovered != names:
+            warnings.add("bone_names_truncated")
+            names = recovered
+    owners = [armature.obj.name for armature in scene_rig.armatures for _ in armature.names]
+    unique, taken = [], set()
+    for index in kept:
+        name = names[index]
+        if name in taken:
+            # Several armatures (or a repeated long name): qualify by the armature, then number.
+            name = f"{owners[index]}/{names[index]}"
+            number = 2
+            while name in taken:
+                name, number = f"{owners[index]}/{names[index]}#{number}", number + 1
+            warnings.add("bone_names_deduplicated")
+        taken.add(name)
+        unique.append(name)
+    return unique
+
+
+def sample_poses(
+    scene, scene_rig: SceneRig, animations: list[ArmatureAction], kept: np.ndarray, to_normalized: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list, bool]:
+    """Skinning matrices of the kept bones at every keyframe of every action that moves them.
+
+    Returns poses (K, B, 4, 4) float64 in normalized space, pose_action (K,) int32 (index into the
+    returned actions), pose_frame (K,) float64, the actions that move the armature, and False when some
+    armature's parts moved differently at the object level (see scene.skinning_matrices).
+    """
+    from_normalized = affine_inverse(to_normalized)
+    poses, pose_action, pose_frame, moving = [], [], [], []
+    all_representable = True
+    # Meshes need not deform, nor be evaluated at all, while only bone matrices are read.
+    with armature_modifiers(scene_rig, enabled=False), parts_hidden(scene_rig):
+        for animation in animations:
+            matrices = []
+            with posed(scene_rig, animation):
+                for frame in animation.frames:
+                    go_to_frame(scene, frame)
+                    world, representable = skinning_matrices(scene_rig)
+                    all_representable &= representable
+                    matrices.append(to_normalized @ world[kept] @ from_normalized)
+            matrices = np.stack(matrices)
+            if np.abs(matrices - np.eye(4)).max() <= STILL_TOLERANCE:
+                continue  # keys nothing that moves a kept bone
+            poses.append(matrices)
+            pose_action.append(np.full(len(matrices), len(moving), dtype=np.int32))
+            pose_frame.append(animation.frames)
+            moving.append(animation)
+    if not poses:
+        return np.zeros((0, kept.size, 4, 4)), np.zeros(0, np.int32), np.zeros(0), [], all_representable
+    return (
+        np.concatenate(poses),
+        np.concatenate(pose_action),
+        np.concatenate(pose_frame),
+        moving,
+        all_representable,
+    )

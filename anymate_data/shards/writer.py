@@ -1,0 +1,92 @@
+"""Streaming shard writing: per-asset tables in, complete zstd shards and an index out.
+
+`pack_shards` reads the per-asset sample and mesh tables one at a time (memory: one asset plus one
+row group), writes each split's rows into shards of at most `rows_per_shard` rows, ordered by id, and
+publishes the whole folder at once (temp folder + rename) with `index.json` inside it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from anymate_data.hashing import sha256_file
+from anymate_data.run.atomic import atomic_dir, atomic_path, atomic_write_json
+from anymate_data.shards.schema import SCHEMA_VERSION, TABLES, with_metadata
+
+ROW_GROUP_ROWS = 32  # ~10 MB per row group of 8192-point samples: small enough to stream
+
+
+def write_table_atomic(path: Path, table: pa.Table, name: str) -> None:
+    """One complete Parquet file with the canonical schema of `name`, atomically."""
+    table = table.cast(with_metadata(TABLES[name], name))
+    with atomic_path(Path(path)) as tmp:
+        pq.write_table(table, tmp, compression="zstd", row_group_size=ROW_GROUP_ROWS)
+
+
+class _ShardSequence:
+    """Writes rows of one (table, split) into consecutive shards of at most `rows_per_shard` rows."""
+
+    def __init__(self, folder: Path, table: str, split: str, rows_per_shard: int):
+        self.folder, self.table, self.split, self.rows_per_shard = folder, table, split, rows_per_shard
+        self.schema = with_metadata(TABLES[table], table)
+        self.number = 0
+        self.writer: pq.ParquetWriter | None = None
+        self.rows_in_shard = 0
+        self.entries: list[dict] = []
+
+    def _path(self) -> Path:
+        return self.folder / self.table / f"{self.split}-{self.number:05d}.parquet"
+
+    def write(self, table: pa.Table) -> None:
+        table = table.cast(self.schema)
+        offset = 0
+        while offset < table.num_rows:
+            if self.writer is None:
+                self._path().parent.mkdir(parents=True, exist_ok=True)
+                self.writer = pq.ParquetWriter(self._path(), self.schema, compression="zstd")
+            take = min(self.rows_per_shard - self.rows_in_shard, table.num_rows - offset)
+            self.writer.write_table(table.slice(offset, take), row_group_size=ROW_GROUP_ROWS)
+            self.rows_in_shard += take
+            offset += take
+            if self.rows_in_shard == self.rows_per_shard:
+                self._close_shard()
+
+    def _close_shard(self) -> None:
+        if self.writer is None:
+            return
+        self.writer.close()
+        path = self._path()
+        self.entries.append({"path": str(path.relative_to(self.folder)), "table": self.table, "split": self.split,
+                             "rows": self.rows_in_shard, "sha256": sha256_file(path)})
+        self.writer, self.rows_in_shard = None, 0
+        self.number += 1
+
+    def close(self) -> list[dict]:
+        self._close_shard()
+        return self.entries
+
+
+def pack_shards(out: Path, assets: Iterable[tuple[str, str, Path, Path]], rows_per_shard: int,
+                extra_index: dict | None = None) -> dict:
+    """Write `out/` from per-asset tables.
+
+    assets : (asset_id, split, samples_path, mesh_path), in any order; packed sorted by (split, id).
+    Returns the index (also written as out/index.json).
+    """
+    ordered = sorted(assets, key=lambda a: (a[1], a[0]))
+    with atomic_dir(Path(out)) as tmp:
+        sequences: dict[tuple[str, str], _ShardSequence] = {}
+        for _asset_id, split, samples_path, mesh_path in ordered:
+            for table, path in (("samples", samples_path), ("meshes", mesh_path)):
+                key = (table, split)
+                if key not in sequences:
+                    sequences[key] = _ShardSequence(tmp, table, split, rows_per_shard)
+                sequences[key].write(pq.read_table(path).sort_by("sample_id" if table == "samples" else "asset_id"))
+        shards = [entry for key in sorted(sequences) for entry in sequences[key].close()]
+        index = {"schema_version": SCHEMA_VERSION, "shards": shards, **(extra_index or {})}
+        atomic_write_json(tmp / "index.json", index)
+    return index

@@ -1,0 +1,168 @@
+"""filter: decide every measured asset: kept (with its split) or dropped with a reason and the value.
+
+Rules, in order (the first that applies is the reason; thresholds in `[filter]`, the paper's defaults):
+
+| reason                | rule |
+|-----------------------|------|
+| `non_finite`          | a NaN or infinity in vertices, weights, bones or poses |
+| `degenerate_mesh`     | no triangles or zero surface area |
+| `too_few_vertices`    | V <= min_vertices (128) |
+| `too_many_vertices`   | V >= max_vertices (65535) |
+| `too_few_bones`       | B <= min_bones (8), counted after pruning unweighted bones |
+| `too_many_bones`      | B >= max_bones (64) |
+| `skeleton_outside`    | outside_ratio > max_outside_ratio (0.7) |
+| `unweighted_vertices` | unweighted fraction > max_unweighted_fraction (0.05) |
+| `low_weight_sums`     | fraction of weighted vertices whose file weights summed below 0.9 > 0.5 |
+| `zero_length_bones`   | fraction of bones of zero length > 0.5 |
+| `lbs_mismatch`        | extract's fidelity check failed (drop_lbs_mismatch) |
+| `duplicate_of:<id>`   | the same mesh as <id>, or a near-duplicate skeleton of <id> (Chamfer < duplicate_threshold) |
+
+Duplicates are found among the assets that pass the other rules, before the split, and the cluster's
+representative is the smallest asset id; so a cluster never straddles train and test. The split is
+decided by a hash of the representative's id (test when below `test_fraction`), or by a fixed test
+list: a cluster with any member on the list goes to test. `small` marks training assets from the
+sketchfab source (Objaverse 1.0).
+
+Decisions need every asset at once (duplicates), so they are computed when the stage lists its work;
+each asset's record is then written by its task like any other stage's.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+from anymate_data.config import Config
+from anymate_data.errors import UserError
+from anymate_data.run.layout import RunDir
+from anymate_data.run.records import Record
+from anymate_data.run.tasks import WorkItem
+from anymate_data.stages.base import Stage, ok_records
+
+SPLIT_SALT = "anymate-split-v1"
+
+
+def count_rules(m: dict, f) -> list[tuple[str, bool, str, float | None, float | None]]:
+    """(reason, applies, measured key, value, threshold) for each per-asset rule, in order."""
+    return [
+        ("non_finite", not m["finite"], "finite", None, None),
+        ("degenerate_mesh", m["faces"] == 0 or m["surface_area"] <= 0.0, "surface_area", m["surface_area"], 0.0),
+        ("too_few_vertices", m["vertices"] <= f.min_vertices, "vertices", m["vertices"], f.min_vertices),
+        ("too_many_vertices", m["vertices"] >= f.max_vertices, "vertices", m["vertices"], f.max_vertices),
+        ("too_few_bones", m["bones"] <= f.min_bones, "bones", m["bones"], f.min_bones),
+        ("too_many_bones", m["bones"] >= f.max_bones, "bones", m["bones"], f.max_bones),
+        ("skeleton_outside", m["outside_ratio"] > f.max_outside_ratio, "outside_ratio", m["outside_ratio"],
+         f.max_outside_ratio),
+        ("unweighted_vertices", m["unweighted_fraction"] > f.max_unweighted_fraction, "unweighted_fraction",
+         m["unweighted_fraction"], f.max_unweighted_fraction),
+        ("low_weight_sums", m["low_weight_fraction"] > f.max_low_weight_fraction, "low_weight_fraction",
+         m["low_weight_fraction"], f.max_low_weight_fraction),
+        ("zero_length_bones", m["zero_length_fraction"] > f.max_zero_length_fraction, "zero_length_fraction",
+         m["zero_length_fraction"], f.max_zero_length_fraction),
+        ("lbs_mismatch", f.drop_lbs_mismatch and m.get("lbs_mismatch", False), "lbs_mismatch", None, None),
+    ]
+
+
+def first_drop(m: dict, f) -> dict | None:
+    for reason, applies, key, value, threshold in count_rules(m, f):
+        if applies:
+            return {"reason": reason, "measure": key, "value": value, "threshold": threshold}
+    return None
+
+
+def test_hash_fraction(asset_id: str) -> float:
+    """A uniform number in [0, 1) from the asset id: the split is a pure function of the id."""
+    digest = hashlib.sha256(f"{SPLIT_SALT}:{asset_id}".encode()).digest()
+    return int.from_bytes(digest[:8], "big") / 2**64
+
+
+def load_test_list(path: str | None) -> set[str]:
+    if not path:
+        return set()
+    try:
+        lines = Path(path).read_text().split()
+    except OSError as exc:
+        raise UserError(f"filter.test_list: cannot read {path}: {exc.strerror}") from None
+    return {line.strip() for line in lines if line.strip() and not line.startswith("#")}
+
+
+def decide(measures: dict[str, dict], config: Config) -> dict[str, dict]:
+    """The decision for every asset id: {"status", "reason", ...measured value, split, small}."""
+    from anymate_data.geometry.dedupe import find_near_duplicates
+    from anymate_data.stages.measure import fingerprint_from_dict
+
+    f = config.filter
+    decisions: dict[str, dict] = {}
+    survivors = []
+    for asset_id in sorted(measures):
+        drop = first_drop(measures[asset_id], f)
+        if drop:
+            decisions[asset_id] = {"status": "dropped", **drop}
+        else:
+            survivors.append(asset_id)
+
+    # Exact duplicates (the same mesh under another file), then near-duplicate skeletons.
+    representative: dict[str, str] = {}
+    by_mesh: dict[str, str] = {}
+    for asset_id in survivors:
+        first = by_mesh.setdefault(measures[asset_id]["mesh_hash"], asset_id)
+        representative[asset_id] = first
+    distinct = [a for a in survivors if representative[a] == a]
+    fingerprints = [fingerprint_from_dict(measures[a]["fingerprint"]) for a in distinct]
+    near = find_near_duplicates(distinct, fingerprints, threshold=f.duplicate_threshold)
+    for asset_id in survivors:
+        root = representative[asset_id]
+        representative[asset_id] = near.get(root, root)
+
+    test_list = load_test_list(f.test_list)
+    cluster_in_test: dict[str, bool] = {}
+    for asset_id in survivors:
+        rep = representative[asset_id]
+        listed = asset_id in test_list
+        cluster_in_test[rep] = cluster_in_test.get(rep, False) or listed
+    for asset_id in survivors:
+        rep = representative[asset_id]
+        if rep != asset_id:
+            how = "same_mesh" if measures[rep]["mesh_hash"] == measures[asset_id]["mesh_hash"] else "skeleton"
+            decisions[asset_id] = {"status": "dropped", "reason": f"duplicate_of:{rep}", "measure": how,
+                                   "value": None, "threshold": f.duplicate_threshold}
+            continue
+        in_test = cluster_in_test[rep] if test_list else test_hash_fraction(rep) < f.test_fraction
+        split = "test" if in_test else "train"
+        source = measures[asset_id].get("provenance", {}).get("source")
+        decisions[asset_id] = {"status": "ok", "reason": None, "split": split,
+                               "small": split == "train" and source in f.small_sources}
+    return decisions
+
+
+class FilterStage(Stage):
+    name = "filter"
+
+    def output_options(self, config: Config) -> dict:
+        return json.loads(json.dumps(config.to_dict()["filter"]))
+
+    def work_items(self, run: RunDir, config: Config) -> list[WorkItem]:
+        measured = {r.asset_id: r for r in ok_records(run, ("measure",))}
+        decisions = decide({a: r.details for a, r in measured.items()}, config)
+        items = []
+        for asset_id, decision in decisions.items():
+            record = measured[asset_id]
+            key = json.dumps([record.output_hash, decision], sort_keys=True)
+            payload = {"decision": decision, "rig": record.output, "measured": summary_of(record.details)}
+            items.append(WorkItem(asset_id, hashlib.sha256(key.encode()).hexdigest(), payload))
+        return items
+
+    def process(self, item: WorkItem, run: RunDir, config: Config, resources) -> Record:
+        decision = dict(item.payload["decision"])
+        status = decision.pop("status")
+        reason = decision.pop("reason")
+        measured = dict(item.payload["measured"])
+        details = {**decision, "provenance": measured.pop("provenance", {}), "measured": measured}
+        return Record(item.asset_id, self.name, status, reason=reason, output=item.payload["rig"],
+                      error=None, details=details)
+
+
+def summary_of(measures: dict) -> dict:
+    """The measured values kept in the filter record (the fingerprint stays in measure's record)."""
+    return {k: v for k, v in measures.items() if k not in ("fingerprint",)}

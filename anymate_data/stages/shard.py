@@ -1,0 +1,166 @@
+"""shard: kept assets -> training samples (8192 points, joints, connectivity, sparse weights) -> shards.
+
+Per asset (in parallel tasks): sample the rest mesh uniformly by area (seeded by the asset id), repair
+tails (the paper's Fig. S1) from the sampled weights, derive joints and connectivity; for a training
+asset, add up to `max_poses` keyframe poses chosen by pose variation (anymate_data/geometry/poses.py):
+the mesh is posed by linear blend skinning with the rig's own weights and matrices, the points keep
+their rest-pose surface positions (same faces and barycentric coordinates, so weights carry over
+exactly), the bones move with their own matrices, and the posed sample is re-centered and re-scaled
+into [-1, 1] before its tails are repaired. Each asset's rows go to a per-asset Parquet file; once
+all tasks are done, `finalize` packs them into the shards (anymate_data/shards/writer.py) with the
+index, and the shards replace the previous ones whole.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+
+from anymate_data.config import Config
+from anymate_data.geometry.joints import joints_and_connectivity
+from anymate_data.geometry.poses import normalize_to_unit_box, posed_bones, select_keyframes
+from anymate_data.geometry.sampling import asset_seed, sample_surface_points
+from anymate_data.geometry.skinning import linear_blend_skinning
+from anymate_data.geometry.tails import repair_tails
+from anymate_data.rig import Rig, read_rig
+from anymate_data.run.layout import RunDir
+from anymate_data.run.records import Record
+from anymate_data.run.tasks import WorkItem
+from anymate_data.shards.schema import MESH_SCHEMA, SAMPLE_SCHEMA
+from anymate_data.hashing import sha256_file
+from anymate_data.shards.writer import pack_shards, write_table_atomic
+from anymate_data.stages.base import Stage, ok_records, read_stage_records
+
+PROVENANCE_COLUMNS = {"source": "source", "file_identifier": "fileIdentifier", "license": "license",
+                      "sha256": "sha256", "file_type": "file_type"}
+
+
+def provenance_columns(asset_id: str, provenance: dict) -> dict:
+    values = {column: provenance.get(key) for column, key in PROVENANCE_COLUMNS.items()}
+    values["sha256"] = values["sha256"] or asset_id
+    return {k: (str(v) if v is not None else None) for k, v in values.items()}
+
+
+def sample_row(asset_id: str, sample_id: str, pose: tuple[str | None, float | None], points, normals, sample,
+               heads, tails, parents, names, rig: Rig, common: dict) -> dict:
+    """One samples-table row: tail repair and joints of a (rest or posed) skeleton over its points."""
+    weights = (sample.weight_indptr, sample.weight_bones, sample.weight_values)
+    repaired = repair_tails(heads, tails, parents, names, points, weights)
+    graph = joints_and_connectivity(repaired.heads, repaired.tails, repaired.parents)
+    action, frame = pose
+    return {
+        "sample_id": sample_id, "asset_id": asset_id, **common,
+        "pose": "rest" if action is None else "keyframe", "pose_action": action,
+        "pose_frame": None if frame is None else float(frame),
+        "num_points": int(points.shape[0]),
+        "points": points.astype(np.float32).reshape(-1), "normals": normals.astype(np.float32).reshape(-1),
+        "num_joints": int(graph.joints.shape[0]), "joints": graph.joints.reshape(-1),
+        "connectivity": graph.connectivity,
+        "bone_joints": np.stack([graph.bone_head_joint, graph.bone_tail_joint], axis=1).reshape(-1),
+        "num_bones": int(repaired.heads.shape[0]), "bone_names": [str(n) for n in repaired.names],
+        "bone_heads": repaired.heads.reshape(-1), "bone_tails": repaired.tails.reshape(-1),
+        "bone_parents": repaired.parents.astype(np.int32),
+        "weight_indptr": sample.weight_indptr.astype(np.int32), "weight_bones": sample.weight_bones,
+        "weight_values": sample.weight_values,
+        "num_vertices": rig.n_vertices, "num_faces": int(rig.faces.shape[0]),
+        "tails_moved": int(repaired.summary["tails_moved"]), "bones_added": int(repaired.summary["bones_added"]),
+    }
+
+
+def posed_surface(rig: Rig, matrices: np.ndarray, sample) -> tuple[np.ndarray, np.ndarray]:
+    """The rest sample's surface points and face normals on the mesh posed by `matrices` (B, 4, 4)."""
+    posed = linear_blend_skinning(rig.vertices, rig.weight_indptr, rig.weight_bones, rig.weight_values, matrices)
+    corners = posed[rig.faces[sample.face_index]]  # (N, 3, 3)
+    points = np.einsum("ni,nij->nj", sample.barycentric.astype(np.float64), corners)
+    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    # A face collapsed by the pose has no normal of its own: keep the rest normal there.
+    normals = np.where(length > 0, normals / np.where(length > 0, length, 1.0), sample.normals)
+    return points, normals
+
+
+def asset_rows(asset_id: str, rig: Rig, split: str, small: bool, provenance: dict, config: Config) -> tuple[list[dict], dict]:
+    """All sample rows of one asset (rest, then chosen keyframes) and a summary for its record."""
+    s = config.shard
+    sample = sample_surface_points(rig.vertices, rig.faces, rig.weight_indptr, rig.weight_bones, rig.weight_values,
+                                   rig.n_bones, count=s.points, seed=asset_seed(asset_id, s.seed))
+    common = {"split": split, "small": small, **provenance_columns(asset_id, provenance)}
+    skeleton = (rig.bone_heads, rig.bone_tails, rig.bone_parents, rig.bone_names)
+    rows = [sample_row(asset_id, asset_id, (None, None), sample.points, sample.normals, sample, *skeleton, rig, common)]
+    chosen = np.zeros(0, dtype=np.int64)
+    if split == "train" and rig.n_poses and s.max_poses:
+        heads_k, tails_k = posed_bones(rig.bone_heads, rig.bone_tails, rig.pose_matrices)
+        chosen, _ = select_keyframes(rig.bone_heads, heads_k, s.max_poses, s.min_pose_variation)
+        for k in chosen:
+            points, normals = posed_surface(rig, rig.pose_matrices[k], sample)
+            center, scale = normalize_to_unit_box(points)
+            action = str(rig.action_names[rig.pose_action[k]])
+            frame = float(rig.pose_frame[k])
+            rows.append(sample_row(
+                asset_id, f"{asset_id}@{action}:{frame:g}", (action, frame),
+                (points - center) * scale, normals, sample,
+                (heads_k[k] - center) * scale, (tails_k[k] - center) * scale, rig.bone_parents, rig.bone_names,
+                rig, common,
+            ))
+    summary = {"samples": len(rows), "poses": [rows[i + 1]["sample_id"] for i in range(len(chosen))],
+               "tails_moved": rows[0]["tails_moved"], "bones_added": rows[0]["bones_added"],
+               "weight_fallback_points": int(sample.weight_fallback.sum())}
+    return rows, summary
+
+
+def mesh_row(asset_id: str, rig: Rig, split: str, provenance: dict) -> dict:
+    return {
+        "asset_id": asset_id, "split": split, **provenance_columns(asset_id, provenance),
+        "num_vertices": rig.n_vertices, "vertices": rig.vertices.reshape(-1),
+        "num_faces": int(rig.faces.shape[0]), "faces": rig.faces.reshape(-1),
+        "num_bones": rig.n_bones, "bone_names": [str(n) for n in rig.bone_names],
+        "bone_heads": rig.bone_heads.reshape(-1), "bone_tails": rig.bone_tails.reshape(-1),
+        "bone_parents": rig.bone_parents,
+        "weight_indptr": rig.weight_indptr.astype(np.int32), "weight_bones": rig.weight_bones,
+        "weight_values": rig.weight_values, "center": rig.center.astype(np.float64), "scale": float(rig.scale),
+    }
+
+
+class ShardStage(Stage):
+    name = "shard"
+
+    def output_options(self, config: Config) -> dict:
+        s = config.shard
+        return {"points": s.points, "seed": s.seed, "max_poses": s.max_poses, "min_pose_variation": s.min_pose_variation}
+
+    def work_items(self, run: RunDir, config: Config) -> list[WorkItem]:
+        return [
+            WorkItem(r.asset_id, r.input_hash or "", {"rig": r.output, "split": r.details["split"],
+                                                      "small": bool(r.details.get("small")),
+                                                      "provenance": r.details.get("provenance", {})})
+            for r in ok_records(run, ("filter",))
+        ]
+
+    def process(self, item: WorkItem, run: RunDir, config: Config, resources) -> Record:
+        p = item.payload
+        rig = read_rig(run.absolute(p["rig"]))
+        rows, summary = asset_rows(item.asset_id, rig, p["split"], p["small"], p["provenance"], config)
+        samples_path = run.output_path(self.name, item.asset_id, ".samples.parquet")
+        mesh_path = run.output_path(self.name, item.asset_id, ".mesh.parquet")
+        write_table_atomic(mesh_path, pa.Table.from_pylist([mesh_row(item.asset_id, rig, p["split"], p["provenance"])],
+                                                           schema=MESH_SCHEMA), "meshes")
+        write_table_atomic(samples_path, pa.Table.from_pylist(rows, schema=SAMPLE_SCHEMA), "samples")
+        return Record(item.asset_id, self.name, "ok", output=run.relative(samples_path),
+                      output_hash=sha256_file(samples_path), details={"split": p["split"], **summary})
+
+    def finalize(self, run: RunDir, config: Config) -> None:
+        kept = {r.asset_id for r in ok_records(run, ("filter",))}
+        assets = [
+            (r.asset_id, r.details["split"], run.absolute(r.output),
+             run.output_path(self.name, r.asset_id, ".mesh.parquet"))
+            for r in read_stage_records(run, self.name) if r.status == "ok" and r.asset_id in kept
+        ]
+        filter_records = read_stage_records(run, "filter")
+        test_assets = sorted(r.asset_id for r in filter_records if r.status == "ok" and r.details.get("split") == "test")
+        test_set = set(test_assets)
+        test_duplicates = sorted(
+            r.asset_id for r in filter_records
+            if (r.reason or "").startswith("duplicate_of:") and r.reason.split(":", 1)[1] in test_set
+        )
+        pack_shards(run.shards, assets, config.shard.rows_per_shard,
+                    extra_index={"test_assets": test_assets, "test_duplicates": test_duplicates})

@@ -1,0 +1,63 @@
+"""A run directory whose extract stage holds rigs built in code, written through the real task store.
+
+Lets measure / filter / shard / validate be tested end to end without Blender.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from anymate_data.config import Config
+from anymate_data.rig import write_rig
+from anymate_data.run.layout import RunDir
+from anymate_data.run.records import Record
+from anymate_data.run.tasks import TaskStore, make_tasks, WorkItem
+from anymate_data.run.atomic import atomic_write_json
+from anymate_data.stages.base import read_stage_records  # noqa: F401  (re-exported for tests)
+from rigs import chain_rig
+
+
+def asset_id(name: str) -> str:
+    import hashlib
+
+    return hashlib.sha256(name.encode()).hexdigest()
+
+
+def write_extracted(run: RunDir, rigs: dict[str, object], source: str = "synth", config: Config | None = None) -> dict:
+    """Write each rig as extract's output and its ok record; returns {name: asset id}."""
+    config = config or Config()
+    ids = {name: asset_id(name) for name in rigs}
+    records = {}
+    for name, rig in rigs.items():
+        out = run.output_path("extract", ids[name], ".npz")
+        data = write_rig(out, rig)
+        import hashlib
+
+        records[ids[name]] = Record(ids[name], "extract", "ok", input_hash=ids[name], output=run.relative(out),
+                                    output_hash=hashlib.sha256(data).hexdigest(),
+                                    details={"provenance": {"source": source, "license": "CC0-1.0", "file": name},
+                                             "warnings": []})
+    items = [WorkItem(i, i) for i in records]
+    for task in make_tasks("extract", items, config.run.task_buckets):
+        TaskStore(run.task_dir("extract", task.name)).finish(task, [records[i.asset_id] for i in task.items])
+    atomic_write_json(run.run_json, {"config": config.to_dict()})
+    return ids
+
+
+def planted_rigs() -> dict[str, object]:
+    """Clean chains of 9..20 bones plus one rig per planted case, with the reason filter must give."""
+    rigs = {f"clean_{n:02d}": chain_rig(n_bones=n, seed=n) for n in range(9, 21)}
+    rigs["too_few_bones"] = chain_rig(n_bones=5)
+    rigs["too_many_bones"] = chain_rig(n_bones=70, n_rings=80)
+    outside = chain_rig(n_bones=12, seed=3)
+    outside.vertices = outside.vertices * np.float32([1, 1, 0.2])  # mesh covers a fifth of the skeleton
+    rigs["skeleton_outside"] = outside
+    unweighted = chain_rig(n_bones=12, seed=4)
+    keep = np.arange(unweighted.n_vertices) % 3 != 0  # a third of the vertices lose their weights
+    dense = unweighted.dense_weights() * keep[:, None]
+    rows, cols = np.nonzero(dense)
+    unweighted.weight_indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=unweighted.n_vertices))])
+    unweighted.weight_bones, unweighted.weight_values = cols.astype(np.int32), dense[rows, cols]
+    rigs["unweighted_vertices"] = unweighted
+    rigs["duplicate_skeleton"] = chain_rig(n_bones=15, seed=15, n_rings=40, ring_vertices=16)  # clean_15's skeleton
+    return rigs

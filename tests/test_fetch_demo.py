@@ -1,0 +1,30 @@
+"""The demo's fetch: a mirror built from the bundled assets (manifests/demo), fetched through the
+package's real GitHub downloader, gives each asset with the sha256 and license its manifest names."""
+
+import json
+from pathlib import Path
+
+from anymate_data.config import Config, RunSection
+from anymate_data.fetch.options import FetchSection
+from anymate_data.run.layout import RunDir
+from anymate_data.stages.base import read_stage_records
+from anymate_data.stages.fetch import run_fetch
+
+DEMO = Path(__file__).resolve().parents[1] / "manifests" / "demo"
+
+
+def test_the_demo_mirror_serves_every_bundled_asset(tmp_path):
+    manifest = json.loads((DEMO / "sources.json").read_text())
+    run = RunDir(tmp_path / "run")
+    result = run_fetch(run, Config(run=RunSection(workers=1)), FetchSection(mirror=str(DEMO)), quiet=True)
+    assert result.stage.counts == {"ok": len(manifest)}
+    records = {r.asset_id: r for r in read_stage_records(run, "fetch")}
+    for entry in manifest:
+        record = records[entry["sha256"]]
+        assert record.details["repo"] == entry["repo"] and record.details["license"] == entry["license"]
+        assert record.details["fileIdentifier"].endswith(entry["path_in_repo"].split(" (")[0])
+    gltf = next(r for r in records.values() if r.details["file_type"] == "gltf")
+    assert sorted(gltf.details["sidecars"]) == ["mannequin_texture.png", "manny_med_mod.bin"]
+    # A second fetch rebuilds the same mirror (same commits) and has nothing to download.
+    again = run_fetch(run, Config(run=RunSection(workers=1)), FetchSection(mirror=str(DEMO)), quiet=True)
+    assert again.downloads.to_download == [] and again.stage.tasks_run == 0

@@ -1,0 +1,213 @@
+"""validate catches each corruption a published dataset could suffer, one at a time."""
+
+import json
+import shutil
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from anymate_data.cli.app import main
+from anymate_data.pipeline import run_stage
+from anymate_data.run.layout import RunDir
+from anymate_data.shards.schema import SAMPLE_SCHEMA, with_metadata
+from anymate_data.shards.validate import validate_shards
+from anymate_data.hashing import sha256_file
+from anymate_data.stages.filter import FilterStage
+from anymate_data.stages.measure import MeasureStage
+from anymate_data.stages.shard import ShardStage
+from pipeline_fixtures import write_extracted
+from rigs import chain_rig
+from test_pipeline_arrays import config
+
+
+@pytest.fixture(scope="module")
+def clean_shards(tmp_path_factory):
+    cfg = config(points=256, test_fraction=0.3)
+    run = RunDir(tmp_path_factory.mktemp("v") / "run")
+    write_extracted(run, {f"a{n}": chain_rig(n_bones=n, seed=n) for n in range(9, 19)}, config=cfg)
+    for stage in (MeasureStage(), FilterStage(), ShardStage()):
+        run_stage(stage, run, cfg, quiet=True)
+    assert validate_shards(run.shards)["ok"]
+    return run.shards
+
+
+@pytest.fixture
+def shards(clean_shards, tmp_path):
+    copy = tmp_path / "shards"
+    shutil.copytree(clean_shards, copy)
+    return copy
+
+
+def index_of(shards):
+    return json.loads((shards / "index.json").read_text())
+
+
+def sample_shard(shards, split="train"):
+    entry = next(e for e in index_of(shards)["shards"] if e["table"] == "samples" and e["split"] == split)
+    return shards / entry["path"]
+
+
+def rewrite(shards, path, table: pa.Table):
+    """Write a shard and fix its index entry, so that only the intended corruption remains."""
+    pq.write_table(table, path, compression="zstd")
+    index = index_of(shards)
+    for entry in index["shards"]:
+        if shards / entry["path"] == path:
+            entry["sha256"], entry["rows"] = sha256_file(path), table.num_rows
+    (shards / "index.json").write_text(json.dumps(index))
+
+
+def edit_rows(shards, path, edit):
+    table = pq.read_table(path)
+    rows = table.to_pylist()
+    edit(rows)
+    rewrite(shards, path, pa.Table.from_pylist(rows, schema=table.schema))
+
+
+def errors(shards):
+    result = validate_shards(shards)
+    assert not result["ok"]
+    return "\n".join(result["errors"])
+
+
+def test_a_float64_column(shards):
+    path = sample_shard(shards)
+    table = pq.read_table(path)
+    i = table.schema.get_field_index("points")
+    rewrite(shards, path, table.set_column(i, pa.field("points", pa.list_(pa.float64()), nullable=False),
+                                           table.column("points").cast(pa.list_(pa.float64()))))
+    assert "column points has type list<" in errors(shards) and "double" in errors(shards)
+
+
+def test_a_missing_column(shards):
+    path = sample_shard(shards)
+    rewrite(shards, path, pq.read_table(path).drop(["normals"]))
+    assert "missing column normals" in errors(shards)
+
+
+def test_nan_in_points(shards):
+    def edit(rows):
+        rows[0]["points"][5] = float("nan")
+    edit_rows(shards, sample_shard(shards), edit)
+    assert "non-finite points" in errors(shards)
+
+
+def test_weights_that_do_not_sum_to_one(shards):
+    def edit(rows):
+        rows[0]["weight_values"] = [v * 1.01 for v in rows[0]["weight_values"]]
+    edit_rows(shards, sample_shard(shards), edit)
+    assert "do not sum to 1" in errors(shards)
+
+
+def test_a_parent_cycle(shards):
+    def edit(rows):
+        rows[0]["bone_parents"][0] = 1  # bone 0 hangs from bone 1, whose parent is bone 0
+    edit_rows(shards, sample_shard(shards), edit)
+    assert "not a topologically ordered forest" in errors(shards)
+
+
+def test_a_connectivity_cycle(shards):
+    def edit(rows):
+        c = rows[0]["connectivity"]
+        c[0], c[1] = 1, 0
+    edit_rows(shards, sample_shard(shards), edit)
+    assert "connectivity has a cycle" in errors(shards)
+
+
+def test_a_tail_on_its_head(shards):
+    def edit(rows):
+        rows[0]["bone_tails"][:3] = rows[0]["bone_heads"][:3]
+    edit_rows(shards, sample_shard(shards), edit)
+    assert "a bone tail equals its head" in errors(shards)
+
+
+def test_a_weight_index_out_of_range(shards):
+    def edit(rows):
+        rows[0]["weight_bones"][0] = rows[0]["num_bones"]
+    edit_rows(shards, sample_shard(shards), edit)
+    assert "weight bone index out of range" in errors(shards)
+
+
+def test_a_duplicate_sample_id(shards):
+    def edit(rows):
+        rows.append(dict(rows[0]))
+    edit_rows(shards, sample_shard(shards), edit)
+    assert "duplicate sample_id" in errors(shards)
+
+
+def test_a_hash_mismatch(shards):
+    index = index_of(shards)
+    index["shards"][0]["sha256"] = "0" * 64
+    (shards / "index.json").write_text(json.dumps(index))
+    assert "sha256 does not match" in errors(shards)
+
+
+def test_a_test_asset_in_train(shards):
+    test_row = pq.read_table(sample_shard(shards, "test")).to_pylist()[0]
+
+    def edit(rows):
+        rows.append({**test_row, "split": "train", "sample_id": test_row["sample_id"] + "@copy:1"})
+    edit_rows(shards, sample_shard(shards, "train"), edit)
+    assert "is in train and test" in errors(shards)
+
+
+def test_a_duplicate_of_a_test_asset_in_train(shards):
+    index = index_of(shards)
+    train_asset = pq.read_table(sample_shard(shards)).column("asset_id")[0].as_py()
+    index["test_duplicates"] = [train_asset]
+    (shards / "index.json").write_text(json.dumps(index))
+    assert "duplicates a test asset but is in train" in errors(shards)
+
+
+def test_a_shard_missing_from_disk_and_one_missing_from_the_index(shards):
+    path = sample_shard(shards)
+    path.rename(path.with_name("train-99999.parquet"))
+    text = errors(shards)
+    assert "listed in index.json but missing" in text and "present but not listed" in text
+
+
+def test_a_file_without_footer(shards):
+    path = sample_shard(shards)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])  # what a killed writer leaves
+    index = index_of(shards)
+    for entry in index["shards"]:
+        if shards / entry["path"] == path:
+            entry["sha256"] = sha256_file(path)
+    (shards / "index.json").write_text(json.dumps(index))
+    assert "unreadable Parquet file" in errors(shards)
+
+
+def test_a_wrong_row_count_in_the_index(shards):
+    index = index_of(shards)
+    index["shards"][0]["rows"] += 1
+    (shards / "index.json").write_text(json.dumps(index))
+    assert "index.json says" in errors(shards)
+
+
+def test_metadata_without_schema_version(shards):
+    path = sample_shard(shards)
+    table = pq.read_table(path)
+    rewrite(shards, path, table.replace_schema_metadata({}))
+    assert "lacks anymate.schema_version" in errors(shards)
+
+
+def test_validate_cli_json_and_exit_codes(clean_shards, shards, capsys):
+    assert main(["validate", str(clean_shards), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["ok"] is True and result["shards"] >= 2 and result["rows"] > 0 and result["errors"] == []
+    index = index_of(shards)
+    index["shards"][0]["sha256"] = "0" * 64
+    (shards / "index.json").write_text(json.dumps(index))
+    assert main(["validate", str(shards), "--json"]) == 1
+    assert json.loads(capsys.readouterr().out)["ok"] is False
+
+
+def test_canonical_schema_is_what_the_writer_writes(clean_shards):
+    path = sample_shard(clean_shards)
+    schema = pq.read_schema(path)
+    assert schema.equals(SAMPLE_SCHEMA)  # names, types, nullability, order
+    assert schema.metadata == with_metadata(SAMPLE_SCHEMA, "samples").metadata
+    assert np.asarray(pq.read_table(path).column("points")[0].as_py()).size % 3 == 0
