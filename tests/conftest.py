@@ -29,14 +29,14 @@ def pytest_collection_modifyitems(config, items):
                 item.add_marker(pytest.mark.skip(reason=f"{marker}: its package is not installed"))
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def real_assets() -> Path:
     if not REAL_ASSETS.is_dir():
         pytest.skip("../shared/assets/real is not present")
     return REAL_ASSETS
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def broken_assets() -> Path:
     if not BROKEN_ASSETS.is_dir():
         pytest.skip("../shared/assets/broken is not present")

@@ -13,7 +13,8 @@
 | started_at  | float64 | unix time the asset started |
 | seconds     | float64 | wall time spent on the asset |
 | attempt     | int32   | 1 for the first try; more after a crash of the whole run |
-| details     | string  | JSON object: the stage's measured values (counts, ratios, provenance, timings) |
+| details     | string  | JSON object: the stage's measured values (counts, ratios, provenance) |
+| timings     | string  | JSON object: seconds per step of the asset (e.g. import_s, extract_s) |
 | log         | string  | tail of what the Blender worker printed (extract); null elsewhere |
 """
 
@@ -45,13 +46,14 @@ RECORD_SCHEMA = pa.schema(
         pa.field("seconds", pa.float64()),
         pa.field("attempt", pa.int32()),
         pa.field("details", pa.string()),
+        pa.field("timings", pa.string()),
         pa.field("log", pa.string()),
     ]
 )
 
 # Columns that describe how a run went rather than what it produced: they differ between an
 # interrupted-and-resumed run and an uninterrupted one.
-TIMING_COLUMNS = ("started_at", "seconds", "attempt", "log")
+TIMING_COLUMNS = ("started_at", "seconds", "attempt", "timings", "log")
 
 
 @dataclasses.dataclass
@@ -68,6 +70,7 @@ class Record:
     seconds: float | None = None
     attempt: int = 1
     details: dict[str, Any] = dataclasses.field(default_factory=dict)
+    timings: dict[str, float] = dataclasses.field(default_factory=dict)
     log: str | None = None
 
     def __post_init__(self):
@@ -77,12 +80,14 @@ class Record:
     def to_row(self) -> dict[str, Any]:
         row = dataclasses.asdict(self)
         row["details"] = json.dumps(self.details, sort_keys=True, default=_json_default)
+        row["timings"] = json.dumps(self.timings, sort_keys=True)
         return row
 
     @classmethod
     def from_row(cls, row: dict[str, Any]) -> "Record":
         row = dict(row)
         row["details"] = json.loads(row.get("details") or "{}")
+        row["timings"] = json.loads(row.get("timings") or "{}")
         return cls(**{k: row.get(k) for k in (f.name for f in dataclasses.fields(cls))})
 
     def to_json(self) -> str:

@@ -17,7 +17,7 @@ from anymate_data.run.tasks import WorkItem
 from anymate_data.stages.base import Stage, ok_records
 
 # Result keys of the worker's extract handler that go into the record's details.
-DETAIL_KEYS = ("counts", "fidelity", "warnings", "timings", "blender_version")
+DETAIL_KEYS = ("counts", "fidelity", "warnings", "blender_version")
 
 
 def worker_config(config: Config):
@@ -78,6 +78,7 @@ class ExtractStage(Stage):
             output_hash=(job.result or {}).get("output_sha256") if ok else None,
             seconds=job.seconds,
             details=details,
+            timings=(job.result or {}).get("timings", {}),
             log=job.log_tail or None,
         )
 
