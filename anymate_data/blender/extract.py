@@ -107,7 +107,8 @@ def extract_asset(params: dict) -> dict:
         "source": {"format": imported.format, "file": imported.path.name},
         "importer_errors": imported.error_lines,
     }
-    rig.meta = dict(summary)
+    # The rig's bytes depend only on the asset: timings go to the record, not into the file.
+    rig.meta = {key: value for key, value in summary.items() if key != "timings"}
     data = write_rig(Path(params["out"]), rig)
     return dict(summary, output_sha256=hashlib.sha256(data).hexdigest())
 
@@ -158,9 +159,7 @@ def build_rig(
     if np.any(np.abs(sums[weighted] - 1.0) > UNNORMALIZED_TOLERANCE):
         built.warnings.add("weights_not_normalized")
 
-    parents = np.concatenate(
-        [np.where(a.parents >= 0, a.parents + a.offset, -1) for a in scene_rig.armatures]
-    )
+    parents = np.concatenate([np.where(a.parents >= 0, a.parents + a.offset, -1) for a in scene_rig.armatures])
     used = np.zeros(scene_rig.n_bones, dtype=bool)
     used[weight_bones] = True
     kept, kept_parents = prune_unweighted_bones(parents, used)

@@ -103,17 +103,21 @@ def exit_when_orphaned() -> None:
     usable: it fires when the *thread* that started us exits, and pools start workers from any thread.)
     """
     parent = os.getppid()
-    private_dir = os.environ.get(PRIVATE_DIR_ENV, "")
 
     def watch() -> None:
         while True:
             time.sleep(PARENT_CHECK_INTERVAL_S)
             if os.getppid() != parent:
-                if os.path.basename(private_dir).startswith(PRIVATE_DIR_PREFIX):  # never a folder of someone else
-                    shutil.rmtree(private_dir, ignore_errors=True)
+                remove_private_dir()
                 os.killpg(os.getpgrp(), signal.SIGKILL)
 
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def remove_private_dir() -> None:
+    private_dir = os.environ.get(PRIVATE_DIR_ENV, "")
+    if os.path.basename(private_dir).startswith(PRIVATE_DIR_PREFIX):  # never a folder of someone else
+        shutil.rmtree(private_dir, ignore_errors=True)
 
 
 class Handlers:
@@ -197,6 +201,8 @@ def main() -> None:
     handlers = Handlers(bpy, selftest=os.environ.get(SELFTEST_ENV) == "1")
     streams.point_output_at(streams.devnull)
     serve(bpy, handlers, streams)
+    # EOF on requests: the supervisor is gone (it kills us rather than closing the pipe when it is not).
+    remove_private_dir()
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -227,6 +233,7 @@ def selftest_job(params: dict) -> dict:
     raise: str           AssetDropped | AssetFailed (with `reason`) | ValueError | SystemExit
     signal: str          send ourselves that signal (SIGSEGV, SIGKILL, ...)
     """
+    started_at = time.time()  # wall clock, comparable across processes: tests check overlaps
     if "print" in params:
         text = params["print"].encode()
         _libc.printf(b"%s", text)
@@ -255,7 +262,8 @@ def selftest_job(params: dict) -> dict:
     import numpy  # the tests check which numpy.py this is
 
     return {"pid": os.getpid(), "cwd": os.getcwd(), "isolated": bool(sys.flags.isolated),
-            "numpy_file": numpy.__file__, "allocated_mb": len(held) * ALLOCATION_CHUNK_MB}
+            "numpy_file": numpy.__file__, "allocated_mb": len(held) * ALLOCATION_CHUNK_MB,
+            "started_at": started_at, "ended_at": time.time()}
 
 
 def _raise_on_demand(name: str, reason: str, message: str) -> None:

@@ -395,7 +395,7 @@ class WorkerPool:
     def run(self, kind: str, params: dict | None = None, log_path: str | os.PathLike | None = None,
             timeout_s: float | None = None) -> JobResult:
         """Run one job on a free worker; see BlenderWorker.run."""
-        for attempt in range(self.config.crash_retries + 1):
+        for _ in range(self.config.crash_retries + 1):
             worker = self._acquire()
             try:
                 result = worker.run(kind, params, log_path, timeout_s)
