@@ -130,7 +130,8 @@ def _check_inside_as_regular_file(target: str, root: str, uri: str) -> None:
     try:
         mode = os.stat(real).st_mode
     except OSError as error:
-        raise AssetFailed("external_uri_rejected", f"URI names no readable file: {uri!r} ({error.strerror})")
+        message = f"URI names no readable file: {uri!r} ({error.strerror})"
+        raise AssetFailed("external_uri_rejected", message) from None
     if not stat.S_ISREG(mode):
         raise AssetFailed("external_uri_rejected", f"URI names something other than a regular file: {uri!r}")
 

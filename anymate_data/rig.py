@@ -27,7 +27,7 @@ Arrays (V vertices, F faces, B bones after pruning, K keyframe poses, A actions,
 | action_names           | (A,) str             | actions that move the armature |
 | center                 | (3,) float64         | world-space center subtracted before scaling |
 | scale                  | () float64           | uniform scale applied after centering |
-| meta_json              | () str               | JSON: counts, warnings, fidelity, timings, blender_version (see `RigMeta`) |
+| meta_json              | () str               | JSON: counts, warnings, fidelity, blender_version, source (see anymate_data/blender/extract.py); no timings, so the same input gives the same bytes |
 
 Unweighted vertices have empty CSR rows; they are counted in meta (`counts.unweighted_vertices`).
 """

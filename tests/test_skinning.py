@@ -73,10 +73,7 @@ def test_lbs_divides_by_the_total_weight_like_the_armature_modifier():
 def test_lbs_with_identity_matrices_is_the_rest_mesh():
     rng = np.random.default_rng(0)
     vertices = rng.normal(size=(50, 3))
-    rows = [
-        [(b, float(w)) for b, w in zip(rng.choice(4, 2, replace=False), rng.random(2) + 0.1)]
-        for _ in range(50)
-    ]
+    rows = [[(b, float(w)) for b, w in zip(rng.choice(4, 2, replace=False), rng.random(2) + 0.1)] for _ in range(50)]
     posed = linear_blend_skinning(vertices, *csr(rows), np.tile(np.eye(4), (4, 1, 1)))
     np.testing.assert_allclose(posed, vertices, atol=1e-12)
 

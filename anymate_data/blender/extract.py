@@ -41,21 +41,23 @@ import numpy as np
 from anymate_data.blender import file_facts
 from anymate_data.blender.fidelity import check_fidelity
 from anymate_data.blender.importers import ImportedAsset, import_asset
-from anymate_data.blender.scene import (
+from anymate_data.blender.poses import (
     ArmatureAction,
+    armature_actions,
+    go_to_frame,
+    parts_hidden,
+    posed,
+    skinning_matrices,
+)
+from anymate_data.blender.scene import (
     RestGeometry,
     SceneRig,
-    armature_actions,
     armature_modifiers,
     asset_objects,
     classify_scene,
     enter_rest_state,
-    go_to_frame,
-    parts_hidden,
-    posed,
     read_rest_state,
     rest_weight_warnings,
-    skinning_matrices,
     to_world,
 )
 from anymate_data.errors import AssetDropped, AssetFailed
@@ -107,8 +109,9 @@ def extract_asset(params: dict) -> dict:
         "source": {"format": imported.format, "file": imported.path.name},
         "importer_errors": imported.error_lines,
     }
-    # The rig's bytes depend only on the asset: timings go to the record, not into the file.
-    rig.meta = {key: value for key, value in summary.items() if key != "timings"}
+    # The rig's bytes depend only on the asset: timings go to the record, not into the file, and so do
+    # importer lines (they may name absolute paths). A resumed run's outputs then equal a whole run's.
+    rig.meta = {key: value for key, value in summary.items() if key not in ("timings", "importer_errors")}
     data = write_rig(Path(params["out"]), rig)
     return dict(summary, output_sha256=hashlib.sha256(data).hexdigest())
 

@@ -11,14 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from anymate_data.blender.scene import (
-    ArmatureAction,
-    SceneRig,
-    armature_modifiers,
-    evaluated_world_vertices,
-    go_to_frame,
-    posed,
-)
+from anymate_data.blender.poses import ArmatureAction, evaluated_world_vertices, go_to_frame, posed
+from anymate_data.blender.scene import SceneRig, armature_modifiers
 from anymate_data.geometry.skinning import linear_blend_skinning
 from anymate_data.rig import Rig
 

@@ -103,14 +103,16 @@ def import_asset(path: Path, asset_root: Path) -> ImportedAsset:
     elif file_format == "fbx":
         check_fbx_container(path)
 
+    private_copy = None
     with captured_output() as output:
         if file_format == "fbx":
             _run_importer(_import_fbx, path)
         elif file_format == "gltf":
             _run_importer(_import_gltf, path)
         else:
-            _import_collada(path)
-    error_lines = [line for line in output.text.splitlines() if "ERROR" in line][:MAX_ERROR_LINES]
+            private_copy = _import_collada(path)
+    text = output.text.replace(private_copy, str(path)) if private_copy else output.text
+    error_lines = [line for line in text.splitlines() if "ERROR" in line][:MAX_ERROR_LINES]
     return ImportedAsset(
         path=path,
         format=file_format,
@@ -182,19 +184,26 @@ def _import_collada_file(path: Path):
     )
 
 
-def _import_collada(path: Path) -> None:
+def _import_collada(path: Path) -> str | None:
+    """Import a .dae, from a private copy with blanked `<init_from>` when it names any image.
+
+    Returns the private copy's path (to be named as the original in messages), or None.
+    """
     data = path.read_bytes()
     if not any(match.group(2) and match.group(2).strip() for match in COLLADA_INIT_FROM.finditer(data)):
         _run_importer(_import_collada_file, path)
-        return
+        return None
     blanked = COLLADA_INIT_FROM.sub(lambda match: b"<%s></%s>" % (match.group(1), match.group(1)), data)
     private = Path(tempfile.mkdtemp(prefix="anymate-dae-"))
+    copy = private / path.name
     try:
-        copy = private / path.name
         copy.write_bytes(blanked)
         _run_importer(_import_collada_file, copy)
+    except AssetFailed as failure:
+        raise AssetFailed(failure.reason, failure.message.replace(str(copy), str(path))) from None
     finally:
         shutil.rmtree(private, ignore_errors=True)
+    return str(copy)
 
 
 def _reason_for_importer_error(message: str) -> str:
@@ -264,9 +273,7 @@ def check_fbx_container(path: Path) -> int:
             raise AssetFailed("import_error", "FBX truncated inside its header")
         (version,) = struct.unpack_from("<I", head, len(FBX_MAGIC))
         if version < FBX_MIN_VERSION:
-            raise AssetFailed(
-                "unsupported_fbx_version", f"Version {version} unsupported, must be 7100 or later"
-            )
+            raise AssetFailed("unsupported_fbx_version", f"Version {version} unsupported, must be 7100 or later")
         record = FBX_RECORD_64 if version >= 7500 else FBX_RECORD_32
         offset = len(FBX_MAGIC) + 4
         for _ in range(FBX_MAX_TOP_LEVEL_RECORDS):

@@ -111,6 +111,9 @@ def worker_env(private_dir: Path, extra_env: Mapping[str, str]) -> dict[str, str
         "TMPDIR": str(private_dir),
         "LANG": "C.UTF-8",
         "LC_ALL": "C.UTF-8",
+        # One worker per core: BLAS threads would only fight Blender's (a 4x4 LAPACK call took ~1 ms).
+        "OPENBLAS_NUM_THREADS": "1",
+        "OMP_NUM_THREADS": "1",
         PRIVATE_DIR_ENV: str(private_dir),
     }
     env.update(extra_env)
