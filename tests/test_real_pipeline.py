@@ -127,3 +127,27 @@ def test_keyframe_augmentation_on_real_assets(sharded):
             assert 1 <= len(poses[asset_id]) <= 3, asset_id
             frames = {(p["pose_action"], p["pose_frame"]) for p in poses[asset_id]}
             assert len(frames) == len(poses[asset_id])
+
+
+def test_a_run_over_the_broken_files_completes_with_a_reason_for_each(broken_assets, tmp_path):
+    """ingest + extract over every bad input: exit 0, one non-ok record per file with a specific
+    reason, and not one byte of /etc/passwd anywhere in the run."""
+    run = RunDir(tmp_path / "run")
+    cli("ingest", str(run.root), str(broken_assets), "--source", "broken")
+    cli("extract", str(run.root), "--timeout", "60")
+    files = sorted(p.name for p in broken_assets.iterdir() if p.suffix.lower() in (".fbx", ".glb", ".gltf", ".dae"))
+    ingest = {r.details["file"]: r for r in read_stage_records(run, "ingest")}
+    extract = {r.asset_id: r for r in read_stage_records(run, "extract")}
+    outcome = {}
+    for record in read_stage_records(run, "ingest"):
+        final = record if record.status != "ok" else extract[record.asset_id]
+        name = record.details["file"]  # failed registrations name their file too
+        outcome[name] = (final.status, final.reason)
+    assert len(ingest) == len(files) and sorted(outcome) == files
+    for name, (status, reason) in outcome.items():
+        assert status in ("dropped", "failed"), name
+        assert reason and reason != "internal_error" and not reason.startswith("internal_error"), (name, reason)
+    secret = open("/etc/passwd", "rb").read()[:24]
+    for path in run.root.rglob("*"):
+        if path.is_file():
+            assert secret not in path.read_bytes(), path

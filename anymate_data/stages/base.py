@@ -47,6 +47,10 @@ class Stage:
     def process(self, item: WorkItem, run: RunDir, config: Config, resources: Any) -> Record:
         raise NotImplementedError
 
+    def failure_details(self, item: WorkItem) -> dict[str, Any]:
+        """What a dropped or failed record keeps about the asset (e.g. which file it was)."""
+        return {}
+
     def finalize(self, run: RunDir, config: Config) -> None:
         """Runs once after every task is complete (e.g. packing shards from per-asset outputs)."""
 
@@ -115,10 +119,12 @@ def process_one(stage: Stage, item: WorkItem, run: RunDir, config: Config, resou
         record = stage.process(item, run, config, resources)
     except AssetOutcome as outcome:
         record = Record(item.asset_id, stage.name, outcome.status, reason=outcome.reason,
-                        error=outcome.message or None, input_hash=item.input_hash)
+                        error=outcome.message or None, input_hash=item.input_hash,
+                        details=stage.failure_details(item))
     except Exception as exc:  # a bug of ours on one asset must not stop the run
         record = Record(item.asset_id, stage.name, "failed", reason=f"internal_error:{type(exc).__name__}",
-                        error=f"{exc}\n{traceback.format_exc(limit=5)}", input_hash=item.input_hash)
+                        error=f"{exc}\n{traceback.format_exc(limit=5)}", input_hash=item.input_hash,
+                        details=stage.failure_details(item))
     record.input_hash = item.input_hash
     record.started_at = started
     if record.seconds is None:

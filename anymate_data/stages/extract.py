@@ -44,6 +44,9 @@ class ExtractStage(Stage):
             items.append(WorkItem(record.asset_id, record.output_hash or record.asset_id, payload))
         return items
 
+    def failure_details(self, item: WorkItem) -> dict:
+        return {"provenance": item.payload.get("provenance", {})}
+
     def open(self, run: RunDir, config: Config):
         from anymate_data.workers.pool import WorkerPool
 

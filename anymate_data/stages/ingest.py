@@ -86,6 +86,13 @@ class IngestStage(Stage):
             items.setdefault(asset_id, WorkItem(asset_id, f"refused:{reason}", {"path": str(path), "refused": reason}))
         return list(items.values())
 
+    def failure_details(self, item: WorkItem) -> dict:
+        path = item.payload.get("path")
+        if not path:
+            return {}
+        return {"file": Path(path).name, "source": item.payload.get("source"),
+                "license": item.payload.get("license"), "provenance": {"local_path": path}}
+
     def process(self, item: WorkItem, run: RunDir, config: Config, resources) -> Record:
         payload = item.payload
         if not payload:
