@@ -98,6 +98,15 @@ class ShardSection:
 
 
 @dataclasses.dataclass(frozen=True)
+class TrainSection:
+    """The short training run of `run` (the demo's proof that the shards train); 0 steps: none."""
+
+    steps: int = 0
+    holdout_fraction: float = 0.2
+    seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     run: RunSection = RunSection()
     sources: SourcesSection = SourcesSection()
@@ -105,6 +114,7 @@ class Config:
     filter: FilterSection = FilterSection()
     shard: ShardSection = ShardSection()
     fetch: FetchSection = FetchSection()
+    train: TrainSection = TrainSection()
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -9,10 +9,6 @@ class UserError(Exception):
     """Bad options, an unusable run directory, a missing input: the command cannot run."""
 
 
-class StageNotBuilt(UserError):
-    """A command whose stage does not exist yet."""
-
-
 class AssetOutcome(Exception):
     """An asset ends here with a reason code (snake_case, optionally `code:detail`) and a message."""
 

@@ -1,7 +1,8 @@
 """`run`: every stage of a recipe in order, resuming where an earlier run stopped.
 
 Sources first (Objaverse-XL or a mirror of it, synthesized assets, local folders), then extract,
-measure, filter, shard, validate and the report; stages not built yet are named and skipped.
+measure, filter, shard, validate and the report, and with `[train] steps` a short training run scored
+against the trivial baselines.
 """
 
 from __future__ import annotations
@@ -12,9 +13,6 @@ from anymate_data.config import Config
 from anymate_data.pipeline import run_stage
 from anymate_data.run.layout import RunDir
 from anymate_data.status import format_status, run_status
-
-NOT_BUILT_YET = ("train",)
-
 
 def run_all(run: RunDir, config: Config, force: bool = False, quiet: bool = False, say=print) -> None:
     from anymate_data.report.stats import write_report
@@ -47,8 +45,28 @@ def run_all(run: RunDir, config: Config, force: bool = False, quiet: bool = Fals
     say(f"validate: {validation['shards']} shards, {validation['rows']} rows: "
         f"{'ok' if validation['ok'] else 'NOT OK: ' + '; '.join(validation['errors'][:5])}")
     report = write_report(run)
-    for name in NOT_BUILT_YET:
-        say(f"{name}: not built yet, skipped")
+    if config.train.steps:
+        train_and_evaluate(run, config, say)
     say("")
     say(format_status(run_status(run)))
     say(f"\noutputs: shards {run.shards} (index.json), report {report}, records under {Path(run.root) / 'stages'}")
+
+
+def train_and_evaluate(run: RunDir, config: Config, say=print) -> None:
+    """A short run of the reference trainer on the shards, scored next to the baselines."""
+    from anymate_data.errors import UserError
+    from anymate_data.train import require_torch
+
+    try:
+        require_torch()
+    except UserError as exc:  # torch is an extra: without it the data pipeline is still complete
+        say(f"train: skipped ({exc})")
+        return
+    from anymate_data.train.trainer import format_evaluation, train
+
+    out = run.root / "model"
+    summary = train(run.shards, out, steps=config.train.steps, seed=config.train.seed,
+                    holdout_fraction=config.train.holdout_fraction)
+    say(f"train: {summary['steps']} steps, {summary['parameters']:,} parameters, checkpoint {summary['checkpoint']}")
+    if summary["metrics"]:
+        say(format_evaluation(summary["metrics"]))

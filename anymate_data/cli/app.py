@@ -1,8 +1,8 @@
 """The `anymate-data` command line: each command parses options and calls one library function.
 
 Exit codes: 0 the command ran to the end (whatever its assets' outcomes); 2 a user error (bad options,
-an unusable run directory), one line on stderr; 3 the command's stage is not built yet; 1 an internal
-error (the traceback with --debug or ANYMATE_DEBUG=1).
+an unusable run directory), one line on stderr; 1 `validate` found errors, or an internal error (the
+traceback with --debug or ANYMATE_DEBUG=1).
 """
 
 from __future__ import annotations
@@ -17,10 +17,9 @@ import typer
 from anymate_data import __version__
 from anymate_data.cli import commands
 from anymate_data.cli.output import error_line, set_quiet
-from anymate_data.errors import StageNotBuilt, UserError
+from anymate_data.errors import UserError
 
 EXIT_USER_ERROR = 2
-EXIT_NOT_BUILT = 3
 
 app = typer.Typer(
     name="anymate-data",
@@ -180,18 +179,50 @@ def synth(
 
 
 @app.command(epilog="Example: anymate-data train runs/demo/shards --out runs/demo/model --steps 300")
-def train(shards: Annotated[Path, typer.Argument(help="The shards directory.")],
-          out: Annotated[Path, typer.Option("--out", help="Where checkpoints and metrics go.")],
-          steps: Annotated[Optional[int], typer.Option("--steps", help="Training steps.")] = None):
+def train(
+    shards: Annotated[Path, typer.Argument(help="The shards directory (or a run directory with shards/).")],
+    out: Annotated[Path, typer.Option("--out", help="Where checkpoints, config, losses and metrics go.")],
+    steps: Annotated[Optional[int], typer.Option(
+        "--steps", help="Optimizer steps (default 300 unless --epochs is given).")] = None,
+    epochs: Annotated[Optional[int], typer.Option(
+        "--epochs", help="Passes over the training rows (with --steps: whichever ends first).")] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of model init, shuffling, point subsets.")] = 0,
+    batch_size: Annotated[int, typer.Option("--batch-size", help="Samples per step.")] = 16,
+    learning_rate: Annotated[float, typer.Option(
+        "--lr", help="Adam learning rate (cosine decay over --steps).")] = 1e-3,
+    num_points: Annotated[int, typer.Option(
+        "--num-points", help="Points per sample and step (a random subset).")] = 1024,
+    holdout_fraction: Annotated[float, typer.Option(
+        "--holdout-fraction", help="Hold back this fraction of the training assets (chosen by asset id hash, "
+        "all poses together) and evaluate on them instead of the test split.")] = 0.0,
+    small: Annotated[bool, typer.Option("--small", help="Train on the paper's `small` subset only.")] = False,
+    loader_workers: Annotated[int, typer.Option("--loader-workers", envvar="ANYMATE_LOADER_WORKERS",
+                                                help="DataLoader worker processes.")] = 0,
+    device: Annotated[Optional[str], typer.Option("--device", envvar="ANYMATE_DEVICE",
+                                                  help="cpu or cuda (default: cuda when available).")] = None,
+    json_out: Json = False,
+):
     """Train the small reference joint / connectivity / skinning model on streamed shards."""
-    raise StageNotBuilt("train is not built yet")
+    commands.train(shards, out, steps=steps, epochs=epochs, seed=seed, batch_size=batch_size,
+                   learning_rate=learning_rate, num_points=num_points, holdout_fraction=holdout_fraction,
+                   small=small, loader_workers=loader_workers, device=device, json_out=json_out)
 
 
 @app.command(epilog="Example: anymate-data evaluate runs/demo/model/last.pt runs/demo/shards --json")
-def evaluate(checkpoint: Annotated[Path, typer.Argument(help="A checkpoint written by train.")],
-             shards: Annotated[Path, typer.Argument(help="The shards directory.")], json_out: Json = False):
+def evaluate(
+    checkpoint: Annotated[Path, typer.Argument(help="A checkpoint written by train.")],
+    shards: Annotated[Path, typer.Argument(help="The shards directory.")],
+    eval_set: Annotated[str, typer.Option(
+        "--eval-set", help="test, holdout (the assets train held back) or auto (holdout when the checkpoint "
+        "has one, else test).")] = "auto",
+    batch_size: Annotated[int, typer.Option("--batch-size", help="Samples per forward pass.")] = 16,
+    device: Annotated[Optional[str], typer.Option("--device", envvar="ANYMATE_DEVICE",
+                                                  help="cpu or cuda (default: cuda when available).")] = None,
+    json_out: Json = False,
+):
     """Score a checkpoint and the trivial baselines with the paper's metrics."""
-    raise StageNotBuilt("evaluate is not built yet")
+    commands.evaluate(checkpoint, shards, eval_set=eval_set, batch_size=batch_size, device=device,
+                      json_out=json_out)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -201,9 +232,6 @@ def main(argv: list[str] | None = None) -> int:
     try:
         result = command.main(args=argv, prog_name="anymate-data", standalone_mode=False)
         return result if isinstance(result, int) else 0
-    except StageNotBuilt as exc:
-        error_line(str(exc))
-        return EXIT_NOT_BUILT
     except UserError as exc:
         error_line(str(exc))
         return EXIT_USER_ERROR

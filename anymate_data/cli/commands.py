@@ -126,6 +126,45 @@ def stats(run_path):
     say(f"report: {write_report(RunDir(run_path))}")
 
 
+def train(shards, out, json_out=False, **options):
+    from anymate_data.train import require_torch
+
+    require_torch()
+    from anymate_data.train.trainer import format_evaluation
+    from anymate_data.train.trainer import train as train_model
+
+    quiet = is_quiet() or json_out
+
+    def progress(record: dict) -> None:
+        if not quiet:
+            say(f"step {record['step']:6d}  loss {record['loss']:.4f}  joint {record['joint']:.4f}  "
+                f"conn {record['connectivity']:.4f}  skin {record['skinning']:.4f}")
+
+    small = options.pop("small")
+    loader_workers = options.pop("loader_workers")
+    summary = train_model(shards, out, on_log=progress, small_only=small, num_workers=loader_workers, **options)
+    if json_out:
+        emit_json(summary)
+        return
+    say(f"trained {summary['steps']} steps ({summary['parameters']:,} parameters on {summary['device']}, "
+        f"{summary['step_seconds']:.3f} s/step); checkpoint {summary['checkpoint']}")
+    say(format_evaluation(summary["metrics"]) if summary["metrics"] else f"not evaluated: {summary['eval_skipped']}")
+
+
+def evaluate(checkpoint, shards, eval_set="auto", batch_size=16, device=None, json_out=False):
+    from anymate_data.train import require_torch
+
+    require_torch()
+    from anymate_data.train.trainer import evaluate as evaluate_model
+    from anymate_data.train.trainer import format_evaluation
+
+    result = evaluate_model(checkpoint, shards, eval_set=eval_set, batch_size=batch_size, device=device)
+    if json_out:
+        emit_json(result)
+    else:
+        say(format_evaluation(result))
+
+
 def record_blender_version(run: RunDir, config: Config) -> None:
     """run.json names the Blender that extracted (from the records, so no worker is started for it)."""
     from anymate_data.stages.base import read_stage_records
