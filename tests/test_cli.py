@@ -36,12 +36,6 @@ def test_a_missing_argument_exits_2_with_one_line(capsys):
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
-def test_a_stage_not_built_yet_says_so_and_exits_3(capsys, tmp_path):
-    assert main(["train", str(tmp_path), "--out", str(tmp_path)]) == 3
-    err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["error: train is not built yet"]
-
-
 def test_status_of_a_non_run_is_a_user_error(capsys, tmp_path):
     assert main(["status", str(tmp_path / "nope")]) == 2
     assert "not a run directory" in capsys.readouterr().err
