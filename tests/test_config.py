@@ -42,3 +42,14 @@ def test_round_trip_through_run_json_dict():
     config = config_from_dict({"sources": {"synth": {"count": 4, "plants": {"too_few_bones": 1}}}})
     again = config_from_dict(config.to_dict())
     assert again == config
+
+
+def test_the_bundled_recipes_resolve():
+    from conftest import REPO
+
+    demo = resolve(None, REPO / "pipelines" / "demo.toml", {})
+    assert demo.sources.synth.count > 0 and demo.fetch.mirror.endswith("manifests/demo")
+    paper = resolve(None, REPO / "pipelines" / "anymate.toml", {})
+    assert (paper.filter.min_vertices, paper.filter.max_vertices, paper.filter.min_bones, paper.filter.max_bones) == (
+        128, 65535, 8, 64)
+    assert paper.filter.max_outside_ratio == 0.7 and paper.shard.points == 8192
