@@ -38,8 +38,9 @@ HANDLERS = {
     "synth": "anymate_data.blender.synth:synth_asset",
 }
 
-# Kinds that never touch the scene skip the factory reset (it costs ~50 ms a job).
-SCENE_FREE_KINDS = {"ping"}
+# Kinds that never touch the scene, or whose handler resets it first (extract's `import_asset`), skip
+# the worker's factory reset (it costs ~50 ms a job).
+SCENE_FREE_KINDS = {"ping", "extract"}
 
 # The `selftest` kind (sleep, allocate, crash on demand) exists only in workers started with this
 # variable set to 1: the supervisor's tests use it to drive the real process machinery.

@@ -1,0 +1,1 @@
+"""Benchmarks of anymate-data: `make bench` (python -m benchmarks.run); see benchmarks/README.md."""
