@@ -10,6 +10,9 @@ not run):
 * **measure_rig**: everything `measure` computes for one asset (counts, triage values, inside test,
   mesh hash, fingerprint).
 
+On a large mesh: the inside test of a 512-point skeleton against a ~60K-vertex UV sphere (~120K
+triangles), fast and exact.
+
 At scale: ``find_near_duplicates`` on 100K synthetic fingerprints (``synthetic_fingerprints``: 1,000
 random bone trees of 9-63 bones, 20 % jittered copies), timed and, in one extra untimed run, its peak
 traced allocations. The naive way, all pairs inside each (bone count, topology) bucket
@@ -126,11 +129,42 @@ def dedupe_figures(sizes: Sizes) -> dict:
     }
 
 
+def large_mesh_figures(sizes: Sizes) -> dict:
+    """The inside test on a ~60K-vertex mesh: 64 bones x 8 points against ~120K triangles."""
+    import numpy as np
+    import trimesh
+
+    from anymate_data.geometry.inside import skeleton_outside_ratio
+
+    sphere = trimesh.creation.uv_sphere(radius=1.0, count=[174, 173])
+    vertices, faces = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    rng = np.random.default_rng(0)
+    heads = rng.uniform(-0.6, 0.6, (64, 3))
+    tails = heads + rng.normal(0.0, 0.1, (64, 3))
+    repeats = sizes.pick(3, 1)
+    timings = {}
+    for exact in (False, True):
+        seconds = []
+        for _ in range(repeats if not exact else 1):
+            started = time.perf_counter()
+            skeleton_outside_ratio(heads, tails, vertices, faces, per_bone=8, exact=exact)
+            seconds.append(time.perf_counter() - started)
+        timings[exact] = seconds
+    say(f"  inside test on {len(vertices)} vertices / {len(faces)} faces: fast {min(timings[False]):.2f} s, "
+        f"exact {min(timings[True]):.2f} s")
+    shape = {"vertices": int(len(vertices)), "faces": int(len(faces)), "points": 512}
+    return {
+        "filter_inside_seconds_60k_vertices": figure(timings[False], "s", **shape),
+        "filter_inside_exact_seconds_60k_vertices": figure(timings[True], "s", **shape),
+    }
+
+
 def run(sizes: Sizes | None = None) -> dict:
     sizes = sizes or Sizes()
     per_asset = per_asset_figures(sizes)
     dedupe = dedupe_figures(sizes)
-    return {"figures": {**per_asset.pop("figures"), **dedupe.pop("figures")}, "per_asset": per_asset,
+    large = large_mesh_figures(sizes)
+    return {"figures": {**per_asset.pop("figures"), **large, **dedupe.pop("figures")}, "per_asset": per_asset,
             "dedupe": dedupe}
 
 
