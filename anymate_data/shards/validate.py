@@ -121,68 +121,67 @@ def _check_skeleton(h, t, parents, names, n_bones) -> str | None:
     return None
 
 
-def _check_sample_row(b: pa.RecordBatch, i: int, L: dict) -> list[str]:
-    def sl(name):
-        offsets, values = L[name]
+def _row_slicer(lists: dict, i: int):
+    """name -> row i's slice of a flat list column (no copy)."""
+    def row(name):
+        offsets, values = lists[name]
         return values[offsets[i]:offsets[i + 1]]
+    return row
 
+
+def _check_skeleton_and_weights(b: pa.RecordBatch, i: int, row, n_rows: int, n_bones: int, rows_name: str,
+                                require_all: bool) -> list[str]:
+    """The checks samples and meshes share: the skeleton, and CSR weights over `n_rows` points/vertices."""
+    problems = []
+    names = b.column("bone_names")[i].as_py()
+    problem = _check_skeleton(row("bone_heads"), row("bone_tails"), row("bone_parents"), names, n_bones)
+    if problem:
+        problems.append(problem)
+    indptr = row("weight_indptr")
+    if indptr.size != n_rows + 1:
+        problems.append(f"weight_indptr length is not {rows_name} + 1")
+    else:
+        problem = _check_weights(indptr, row("weight_bones"), row("weight_values"), n_bones, require_all)
+        if problem:
+            problems.append(problem)
+    return problems
+
+
+def _check_sample_row(b: pa.RecordBatch, i: int, lists: dict) -> list[str]:
+    row = _row_slicer(lists, i)
     problems = []
     n_points, n_joints, n_bones = (int(b.column(c)[i].as_py()) for c in ("num_points", "num_joints", "num_bones"))
-    points, normals, joints = sl("points"), sl("normals"), sl("joints")
+    points, normals, joints = row("points"), row("normals"), row("joints")
     if points.size != 3 * n_points or normals.size != 3 * n_points:
         problems.append("points/normals length does not match num_points")
     if not (np.all(np.isfinite(points)) and np.all(np.isfinite(normals)) and np.all(np.isfinite(joints))):
         problems.append("non-finite points, normals or joints")
     if joints.size != 3 * n_joints:
         problems.append("joints length does not match num_joints")
-    connectivity = sl("connectivity")
+    connectivity = row("connectivity")
     if connectivity.size != n_joints or (n_joints and (connectivity.min() < 0 or connectivity.max() >= n_joints)):
         problems.append("connectivity out of range")
     elif n_joints and not _forest(connectivity):
         problems.append("connectivity has a cycle")
-    bone_joints = sl("bone_joints")
+    bone_joints = row("bone_joints")
     if bone_joints.size != 2 * n_bones or (bone_joints.size and (bone_joints.min() < 0 or bone_joints.max() >= n_joints)):
         problems.append("bone_joints out of range")
-    names = b.column("bone_names")[i].as_py()
-    problem = _check_skeleton(sl("bone_heads"), sl("bone_tails"), sl("bone_parents"), names, n_bones)
-    if problem:
-        problems.append(problem)
-    indptr = sl("weight_indptr")
-    if indptr.size != n_points + 1:
-        problems.append("weight_indptr length is not num_points + 1")
-    else:
-        problem = _check_weights(indptr, sl("weight_bones"), sl("weight_values"), n_bones, require_all=True)
-        if problem:
-            problems.append(problem)
-    return problems
+    return problems + _check_skeleton_and_weights(b, i, row, n_points, n_bones, "num_points", require_all=True)
 
 
-def _check_mesh_row(b: pa.RecordBatch, i: int, L: dict) -> list[str]:
-    def sl(name):
-        offsets, values = L[name]
-        return values[offsets[i]:offsets[i + 1]]
-
+def _check_mesh_row(b: pa.RecordBatch, i: int, lists: dict) -> list[str]:
+    row = _row_slicer(lists, i)
     problems = []
     n_vertices, n_faces, n_bones = (int(b.column(c)[i].as_py()) for c in ("num_vertices", "num_faces", "num_bones"))
-    vertices, faces = sl("vertices"), sl("faces")
+    vertices, faces = row("vertices"), row("faces")
     if vertices.size != 3 * n_vertices or faces.size != 3 * n_faces:
         problems.append("vertices/faces length does not match the counts")
     elif not np.all(np.isfinite(vertices)):
         problems.append("non-finite vertices")
     elif faces.size and (faces.min() < 0 or faces.max() >= n_vertices):
         problems.append("face index out of range")
-    problem = _check_skeleton(sl("bone_heads"), sl("bone_tails"), sl("bone_parents"),
-                              b.column("bone_names")[i].as_py(), n_bones)
-    if problem:
-        problems.append(problem)
-    indptr = sl("weight_indptr")
-    if indptr.size != n_vertices + 1:
-        problems.append("weight_indptr length is not num_vertices + 1")
-    else:
-        problem = _check_weights(indptr, sl("weight_bones"), sl("weight_values"), n_bones, require_all=False)
-        if problem:
-            problems.append(problem)
-    return problems
+    # Unweighted vertices are allowed in the mesh table (the file's own); every sample point has weights.
+    return problems + _check_skeleton_and_weights(b, i, row, n_vertices, n_bones, "num_vertices", require_all=False)
 
 
 def validate_shards(path: Path) -> dict:
