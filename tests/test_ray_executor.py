@@ -3,7 +3,6 @@ worker killed mid-extract, and resume."""
 
 import dataclasses
 import os
-import shutil
 import signal
 import threading
 import time

@@ -123,7 +123,7 @@ def split_batch(batch: list[dict]) -> list[list[dict]]:
     asserts the first and keys its objects by fileIdentifier)."""
     parts: list[tuple[dict[str, str], set[str], list[dict]]] = []
     for candidate in batch:
-        for commits, identifiers, members in parts:
+        for commits, identifiers, members in parts:  # noqa: B007 (the matching part is used after the break)
             repo = candidate["repo"]
             if commits.get(repo, candidate["commit"]) == candidate["commit"] and \
                     candidate["fileIdentifier"] not in identifiers:
