@@ -151,3 +151,26 @@ def test_stats_report_has_every_plot(built):
         assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
         assert f'src="{name}.png"' in text
     assert "too_few_bones: 1" in text
+
+
+def test_a_fixed_test_list_moves_whole_duplicate_clusters_and_small_marks_sketchfab(tmp_path):
+    import dataclasses
+
+    from pipeline_fixtures import asset_id
+
+    rigs = planted_rigs()
+    pair = sorted([asset_id("clean_15"), asset_id("duplicate_skeleton")])
+    listed = tmp_path / "test_ids.txt"
+    listed.write_text(f"# fixed test assets\n{pair[1]}\n{asset_id('clean_10')}\n")  # the dropped twin is listed
+    cfg = config()
+    cfg = dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, test_list=str(listed)))
+    run = RunDir(tmp_path / "run")
+    ids = write_extracted(run, rigs, source="sketchfab", config=cfg)
+    for stage in (MeasureStage(), FilterStage()):
+        run_stage(stage, run, cfg, quiet=True)
+    records = {r.asset_id: r for r in read_stage_records(run, "filter")}
+    assert records[pair[0]].details["split"] == "test"  # its cluster has a listed member
+    assert records[ids["clean_10"]].details["split"] == "test"
+    kept = [r for r in records.values() if r.status == "ok"]
+    assert {r.asset_id for r in kept if r.details["split"] == "test"} == {pair[0], ids["clean_10"]}
+    assert all(r.details["small"] == (r.details["split"] == "train") for r in kept)  # every source is sketchfab
