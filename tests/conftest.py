@@ -43,6 +43,18 @@ def broken_assets() -> Path:
     return BROKEN_ASSETS
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One intra-op thread: on two cores shared with other processes, torch's spinning worker threads
+    make a step several times slower than a single thread does."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def cli(*args: str, env: dict | None = None, timeout: float = 600, check: bool = True) -> subprocess.CompletedProcess:
     """Run the real console entry point in a subprocess."""
     full_env = {**os.environ, "ANYMATE_QUIET": "1", **(env or {})}

@@ -11,19 +11,7 @@ import pytest
 from anymate_data.train.sources import RowFilter, holdout_assets, sample_shards
 from anymate_data.train.synthetic import make_synthetic_shards
 
-pytestmark = pytest.mark.torch
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """One intra-op thread: on two cores shared with other processes, torch's spinning worker threads
-    make a step several times slower than a single thread does."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("one_torch_thread")]
 
 
 @pytest.fixture(scope="module")

@@ -16,19 +16,8 @@ from anymate_data.errors import UserError
 from anymate_data.train.metrics import ALL_KEYS, JOINT_KEYS, SKINNING_KEYS
 from anymate_data.train.synthetic import make_synthetic_shards
 
-pytestmark = pytest.mark.torch
+pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("one_torch_thread")]
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """One intra-op thread: on two cores shared with other processes, torch's spinning worker threads
-    make a step several times slower than a single thread does."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 TINY_MODEL = {"dim": 64, "heads": 4, "latents": 32, "encoder_layers": 1, "joint_queries": 48,
               "fourier_bands": 5}
