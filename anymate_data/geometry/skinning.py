@@ -71,8 +71,10 @@ def linear_blend_skinning(
     rest = vertices[rows]  # (nnz, 3)
     chosen = matrices[weight_bones]  # (nnz, 4, 4)
     moved = np.einsum("nij,nj->ni", chosen[:, :3, :3], rest) + chosen[:, :3, 3]
-    displacement = np.zeros((n_vertices, 3))
-    np.add.at(displacement, rows, weight_values[:, None] * (moved - rest))
+    weighted_move = weight_values[:, None] * (moved - rest)
+    # One bincount per axis sums the (vertex, bone) terms per vertex; np.add.at is ~10x slower.
+    displacement = np.column_stack([np.bincount(rows, weights=weighted_move[:, axis], minlength=n_vertices)
+                                    for axis in range(3)])
 
     totals = np.bincount(rows, weights=weight_values, minlength=n_vertices)
     deformed = totals > MIN_TOTAL_WEIGHT

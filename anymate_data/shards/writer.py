@@ -14,17 +14,33 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from anymate_data.hashing import sha256_file
-from anymate_data.run.atomic import atomic_dir, atomic_path, atomic_write_json
+from anymate_data.run.atomic import atomic_dir, atomic_path, atomic_write_json, fsync_file
 from anymate_data.shards.schema import SCHEMA_VERSION, TABLES, with_metadata
 
 ROW_GROUP_ROWS = 32  # ~10 MB per row group of 8192-point samples: small enough to stream
+
+
+def _leaf_type(data_type: pa.DataType) -> pa.DataType:
+    while pa.types.is_list(data_type) or pa.types.is_large_list(data_type):
+        data_type = data_type.value_type
+    return data_type
+
+
+def write_options(schema: pa.Schema) -> dict:
+    """Parquet writer options for a table of `schema`: zstd, dictionary encoding for text columns only.
+
+    Dictionary-encoding the float and index lists (pyarrow's default for every column) made the
+    per-asset sample files 1.7x larger and their writes 3.5x slower: points hardly ever repeat.
+    """
+    text = [f.name for f in schema if pa.types.is_string(_leaf_type(f.type))]
+    return {"compression": "zstd", "use_dictionary": text}
 
 
 def write_table_atomic(path: Path, table: pa.Table, name: str) -> None:
     """One complete Parquet file with the canonical schema of `name`, atomically."""
     table = table.cast(with_metadata(TABLES[name], name))
     with atomic_path(Path(path)) as tmp:
-        pq.write_table(table, tmp, compression="zstd", row_group_size=ROW_GROUP_ROWS)
+        pq.write_table(table, tmp, row_group_size=ROW_GROUP_ROWS, **write_options(table.schema))
 
 
 class _ShardSequence:
@@ -47,7 +63,7 @@ class _ShardSequence:
         while offset < table.num_rows:
             if self.writer is None:
                 self._path().parent.mkdir(parents=True, exist_ok=True)
-                self.writer = pq.ParquetWriter(self._path(), self.schema, compression="zstd")
+                self.writer = pq.ParquetWriter(self._path(), self.schema, **write_options(self.schema))
             take = min(self.rows_per_shard - self.rows_in_shard, table.num_rows - offset)
             self.writer.write_table(table.slice(offset, take), row_group_size=ROW_GROUP_ROWS)
             self.rows_in_shard += take
@@ -60,6 +76,7 @@ class _ShardSequence:
             return
         self.writer.close()
         path = self._path()
+        fsync_file(path)  # the folder's rename publishes it: its bytes must be on disk first
         self.entries.append({"path": str(path.relative_to(self.folder)), "table": self.table, "split": self.split,
                              "rows": self.rows_in_shard, "sha256": sha256_file(path)})
         self.writer, self.rows_in_shard = None, 0

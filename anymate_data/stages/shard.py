@@ -13,6 +13,8 @@ index, and the shards replace the previous ones whole.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pyarrow as pa
 
@@ -67,12 +69,34 @@ def sample_row(asset_id: str, sample_id: str, pose: tuple[str | None, float | No
     }
 
 
-def posed_surface(rig: Rig, matrices: np.ndarray, sample) -> tuple[np.ndarray, np.ndarray]:
+@dataclasses.dataclass(frozen=True)
+class SampledCorners:
+    """The vertices under a sample's faces, with their weights (CSR): posing only these is enough."""
+
+    vertices: np.ndarray  # (U, 3)
+    weight_indptr: np.ndarray  # (U + 1,)
+    weight_bones: np.ndarray
+    weight_values: np.ndarray
+    corners: np.ndarray  # (N, 3) index into `vertices` of each point's face corners
+
+    @classmethod
+    def of(cls, rig: Rig, face_index: np.ndarray) -> "SampledCorners":
+        used, corners = np.unique(rig.faces[face_index], return_inverse=True)
+        counts = np.diff(rig.weight_indptr)[used]
+        indptr = np.zeros(used.size + 1, dtype=np.int64)
+        np.cumsum(counts, out=indptr[1:])
+        entries = np.repeat(rig.weight_indptr[used] - indptr[:-1], counts) + np.arange(indptr[-1])
+        return cls(rig.vertices[used], indptr, rig.weight_bones[entries], rig.weight_values[entries],
+                   corners.reshape(-1, 3))
+
+
+def posed_surface(corners: SampledCorners, matrices: np.ndarray, sample) -> tuple[np.ndarray, np.ndarray]:
     """The rest sample's surface points and face normals on the mesh posed by `matrices` (B, 4, 4)."""
-    posed = linear_blend_skinning(rig.vertices, rig.weight_indptr, rig.weight_bones, rig.weight_values, matrices)
-    corners = posed[rig.faces[sample.face_index]]  # (N, 3, 3)
-    points = np.einsum("ni,nij->nj", sample.barycentric.astype(np.float64), corners)
-    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    posed = linear_blend_skinning(corners.vertices, corners.weight_indptr, corners.weight_bones,
+                                  corners.weight_values, matrices)
+    triangles = posed[corners.corners]  # (N, 3, 3)
+    points = np.einsum("ni,nij->nj", sample.barycentric.astype(np.float64), triangles)
+    normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
     length = np.linalg.norm(normals, axis=1, keepdims=True)
     # A face collapsed by the pose has no normal of its own: keep the rest normal there.
     normals = np.where(length > 0, normals / np.where(length > 0, length, 1.0), sample.normals)
@@ -91,8 +115,9 @@ def asset_rows(asset_id: str, rig: Rig, split: str, small: bool, provenance: dic
     if split == "train" and rig.n_poses and s.max_poses:
         heads_k, tails_k = posed_bones(rig.bone_heads, rig.bone_tails, rig.pose_matrices)
         chosen, _ = select_keyframes(rig.bone_heads, heads_k, s.max_poses, s.min_pose_variation)
+        corners = SampledCorners.of(rig, sample.face_index) if chosen.size else None
         for k in chosen:
-            points, normals = posed_surface(rig, rig.pose_matrices[k], sample)
+            points, normals = posed_surface(corners, rig.pose_matrices[k], sample)
             center, scale = normalize_to_unit_box(points)
             action = str(rig.action_names[rig.pose_action[k]])
             frame = float(rig.pose_frame[k])
