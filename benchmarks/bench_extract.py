@@ -29,18 +29,19 @@ import time
 from pathlib import Path
 
 from benchmarks.common import (REPO, WORK, Sizes, bench_config, extract_sets, figure, ingested_run, ingested_sources,
-                               ratios, say)
+                               merge_set_figures, ratios, say)
 
 # A run directory with every SUBSET_FRACTION-th file of each set is extracted too (1 and 2 workers).
 SUBSET_FRACTION = 3
 
 
-def _ours(run, workers: int) -> dict:
+def _ours(run, workers: int, config=None) -> dict:
+    """The extract stage on `run`, timed; `config` (default: `bench_config(workers)`) picks the executor."""
     from anymate_data.pipeline import run_stage
     from anymate_data.stages.base import read_stage_records
     from anymate_data.stages.extract import ExtractStage
 
-    config = bench_config(workers)
+    config = config or bench_config(workers)
     started = time.perf_counter()
     result = run_stage(ExtractStage(), run, config, force=True, quiet=True)
     wall = time.perf_counter() - started
@@ -161,13 +162,7 @@ def run(sizes: Sizes | None = None) -> dict:
     per_process_repeats = sizes.pick(2, 1)
     sets = extract_sets(sizes)
     results = {name: measure_set(name, files, repeats, per_process_repeats) for name, files in sets.items()}
-    headline = "real" if "real" in results else "synth"
-    figures = {}
-    for name, result in results.items():
-        for key, value in result["figures"].items():
-            figures[f"{key}_{name}"] = value
-    for key, value in results[headline]["figures"].items():
-        figures[key] = value
+    figures, headline = merge_set_figures(results)
     return {"figures": figures, "headline_assets": headline, "sets": results, "real_assets_present": "real" in sets}
 
 

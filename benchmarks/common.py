@@ -36,7 +36,7 @@ SYNTH_SEED = 0
 
 @dataclasses.dataclass
 class Sizes:
-    """How much each benchmark does; `quick` is the development mode (~2-3 minutes in all)."""
+    """How much each benchmark does; `quick` is the development mode (~3 minutes in all)."""
 
     quick: bool = False
 
@@ -171,6 +171,18 @@ def extract_sets(sizes: Sizes) -> dict[str, list[Path]]:
         sets["real"] = real[:6] if sizes.quick else real
     sets["synth"] = synth_assets(sizes.pick(48, 6))[0]
     return sets
+
+
+def merge_set_figures(results: dict[str, dict]) -> tuple[dict, str]:
+    """Figures of per-asset-set results: every figure suffixed with its set's name, and the headline
+    set's (the real assets when present) also under the plain name. Returns (figures, headline set)."""
+    headline = "real" if "real" in results else "synth"
+    figures = {}
+    for name, result in results.items():
+        for key, value in result["figures"].items():
+            figures[f"{key}_{name}"] = value
+    figures.update(results[headline]["figures"])
+    return figures, headline
 
 
 def benchmark_rigs(sizes: Sizes) -> list[tuple[str, object, object]]:

@@ -2,9 +2,9 @@
 
     python -m benchmarks.run [--quick] [--only NAME ...] [--keep-work]
 
-Benchmarks, in this order: extract, filter, shard, pipeline, loader (``benchmarks/bench_*.py``; loader
-runs when ``benchmarks/bench_loader.py`` exists). A full run of all of them writes
-``benchmarks/results/latest.json`` and ``latest.md``; ``--quick`` (small sizes, ~2-3 minutes, for
+Benchmarks, in this order: extract, filter, shard, pipeline, loader, ray (``benchmarks/bench_*.py``;
+loader runs when ``benchmarks/bench_loader.py`` exists). A full run of all of them writes
+``benchmarks/results/latest.json`` and ``latest.md``; ``--quick`` (small sizes, ~3 minutes, for
 development) writes ``quick.json`` / ``quick.md``; ``--only`` writes ``partial.json`` / ``partial.md``,
 so a partial or quick run never replaces the full results.
 
@@ -33,13 +33,14 @@ from pathlib import Path
 from benchmarks.common import BENCH, REPO, WORK, Sizes, TreeMemory, clean_work, figure, machine, say, versions
 
 RESULTS = BENCH / "results"
-BENCHMARKS = ("extract", "filter", "shard", "pipeline", "loader")
+BENCHMARKS = ("extract", "filter", "shard", "pipeline", "loader", "ray")
 
 # (comparison, threshold, the target as PRODUCT.md states it). Figures without an entry have no target.
 TARGETS = {
     "extract_vs_floor": ("<=", 1.5, "<= 1.5 (extraction costs at most 1.5x factory reset + import)"),
     "extract_vs_process_per_asset": ("<", 1.0, "< 1 (Blender started once per worker, not once per asset)"),
     "extract_2_workers_speedup": (">=", 1.7, ">= 1.7 (two workers on a 2-core machine)"),
+    "extract_ray_2_workers_speedup": (">=", 1.7, ">= 1.7 (two workers on a 2-core machine)"),
     "shard_vs_python_loop": (">=", 30.0, ">= 30x faster than a per-point Python loop"),
     "shard_vs_extract_per_asset": ("<", 1.0, "< 1 (shard never the bottleneck next to extraction)"),
     "pipeline_time_ratio_10x": ("<=", 11.0, "~10 = linear (met: <= 11)"),
@@ -52,7 +53,9 @@ HEADLINE = ("extract_vs_floor", "extract_vs_floor_per_asset", "extract_vs_proces
             "filter_inside_seconds_per_asset", "filter_dedupe_seconds_at_scale", "shard_vs_python_loop",
             "sampling_vs_python_loop", "shard_vs_extract_per_asset", "shard_write_mb_per_s",
             "pipeline_time_ratio_10x", "pipeline_peak_memory_ratio_10x", "pipeline_largest_process_memory_ratio_10x",
-            "loader_samples_per_s_workers_0", "model_step_seconds", "loader_batch_vs_step")
+            "loader_samples_per_s_workers_0", "model_step_seconds", "loader_batch_vs_step",
+            "extract_ray_2_workers_speedup", "extract_ray_2_workers_speedup_marginal", "extract_ray_vs_local_1_worker",
+            "extract_ray_assets_per_s_1_worker", "extract_ray_assets_per_s_2_workers")
 
 
 _LOADER_CHILD = "import json, sys; from benchmarks.bench_loader import run; print(json.dumps(run(**json.loads(sys.argv[1]))))"
@@ -201,7 +204,7 @@ def write_atomic(path: Path, text: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Run the benchmarks; write benchmarks/results/*.json and *.md")
-    parser.add_argument("--quick", action="store_true", help="small sizes (~2-3 minutes), for development")
+    parser.add_argument("--quick", action="store_true", help="small sizes (~3 minutes), for development")
     parser.add_argument("--only", nargs="+", choices=BENCHMARKS, metavar="NAME",
                         help=f"run only these benchmarks ({', '.join(BENCHMARKS)})")
     parser.add_argument("--keep-work", action="store_true",
