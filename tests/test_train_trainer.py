@@ -3,8 +3,9 @@ on held-back data, the outputs are complete, checkpoints round-trip, evaluate ha
 
 The generated creatures vary in heading, proportions, limb count and pose, so the mean skeleton is
 a poor guess and the joints must be read off the points; weights fall off with distance to the
-bones, so skinning is learnable from the inputs. Both are things a model learns, not gets for free:
-the distance prior of the skinning head starts at zero.
+bones, so skinning is learnable from the inputs. The skinning head starts from a distance prior (a
+soft nearest bone), so beating the baselines there is checked against that starting point too: the
+trained head must score better than the untrained one.
 """
 
 import json
@@ -73,6 +74,39 @@ def test_model_beats_the_mean_skeleton_and_uniform_weights_on_held_back_assets(t
     assert model["skin_cos"] > baselines["uniform_weights"]["skin_cos"]
     assert model["skin_mae"] < baselines["uniform_weights"]["skin_mae"]
     assert model["skin_ce"] < baselines["uniform_weights"]["skin_ce"]
+
+
+def _test_set_skinning(model, shards) -> dict:
+    from anymate_data.train.loader import ShardDataset, collate_samples
+    from anymate_data.train.metrics import MetricAccumulator, skinning_metrics
+    from anymate_data.train.sources import RowFilter
+
+    batch = collate_samples(list(ShardDataset(shards, RowFilter(split="test"), num_points=256, shuffle=False)))
+    scores = MetricAccumulator()
+    for i, predicted in enumerate(model.predict(batch)):
+        bones = int(batch["bone_mask"][i].sum())
+        scores.add(skinning_metrics(predicted["weights"], batch["weights"][i, :, :bones].numpy()))
+    return scores.means()
+
+
+def test_skinning_learns_beyond_its_distance_prior_and_beats_the_nearest_bone(trained, shards):
+    import torch
+
+    from anymate_data.train.model import ModelConfig, RiggingModel
+    from anymate_data.train.trainer import load_checkpoint
+
+    out, summary = trained
+    torch.manual_seed(0)
+    untrained = _test_set_skinning(RiggingModel(ModelConfig(**TINY_MODEL)).eval(), shards)
+    learned = _test_set_skinning(load_checkpoint(out / "last.pt")[0], shards)
+    assert learned["skin_cos"] > untrained["skin_cos"]
+    assert learned["skin_mae"] < untrained["skin_mae"]
+    assert learned["skin_ce"] < untrained["skin_ce"]
+    nearest = summary["metrics"]["baselines"]["nearest_bone"]
+    model = summary["metrics"]["model"]
+    assert model["skin_cos"] > nearest["skin_cos"]
+    assert model["skin_mae"] < nearest["skin_mae"]
+    assert model["skin_ce"] < nearest["skin_ce"]
 
 
 def test_evaluate_json_has_the_product_keys_and_matches_metrics_json(trained, shards):

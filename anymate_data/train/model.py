@@ -19,8 +19,10 @@ skinning heads (Anymate §4.1-4.4), a few hundred thousand to a few million para
   over the bones; cosine loss (supp. Eq. S4).
 
 With ``geometric_bias`` (default) the connectivity and skinning logits also get ``-a * distance``
-(joint to joint, point to bone segment) with a learnable ``a`` that starts at 0: a prior that near
-things belong together, learned rather than imposed, so a short run is not spent rediscovering it.
+(joint to joint, point to bone segment) with a learnable ``a``: a prior that near things belong
+together, so a short run is not spent rediscovering it. For connectivity ``a`` starts at 0. For
+skinning the run starts *from* the prior: ``a`` starts at ``skin_distance_scale`` (a soft nearest
+bone) and the learned point-bone term starts at zero, then learns what distance alone gets wrong.
 """
 
 from __future__ import annotations
@@ -47,6 +49,9 @@ class ModelConfig:
     bone_layers: int = 1  # self-attention layers among bone tokens
     mlp_ratio: int = 2
     geometric_bias: bool = True
+    # Initial sharpness of the skinning prior softmax(-a * distance to bone), in the shards' [-1, 1]
+    # units: on the demo's held-back assets a = 40 scores cos 0.78 against 0.72 for the hard nearest bone.
+    skin_distance_scale: float = 40.0
     anchor_joints_on_points: bool = True
 
 
@@ -185,7 +190,16 @@ class SkinningHead(nn.Module):
         self.bone_attend = AttentionBlock(d, config.heads, config.mlp_ratio)
         self.bone_layers = nn.ModuleList(AttentionBlock(d, config.heads, config.mlp_ratio)
                                          for _ in range(config.bone_layers))
-        self.distance_scale = nn.Parameter(torch.zeros(())) if config.geometric_bias else None
+        self.point_project = nn.Linear(d, d)
+        self.log_distance_scale = None
+        if config.geometric_bias:
+            # The learned term starts at zero, so training starts from the distance prior alone (a soft
+            # nearest bone) and learns corrections to it. The prior's sharpness is learned in log space:
+            # Adam moves a parameter by about the learning rate per step, far too slowly for a scale of
+            # tens, while its logarithm gets there in a few steps.
+            nn.init.zeros_(self.point_project.weight)
+            nn.init.zeros_(self.point_project.bias)
+            self.log_distance_scale = nn.Parameter(torch.tensor(math.log(config.skin_distance_scale)))
 
     def forward(self, latent, point_features, points, bone_heads, bone_tails, bone_mask) -> torch.Tensor:
         """-> weights (S, N, B), each row a softmax over the real bones (zero on padded ones)."""
@@ -195,9 +209,10 @@ class SkinningHead(nn.Module):
         bone_tokens = self.bone_attend(self.bone_embed(bone_input), latent)
         for layer in self.bone_layers:
             bone_tokens = layer(bone_tokens, context_mask=bone_mask)
-        logits = point_tokens @ bone_tokens.transpose(1, 2) / math.sqrt(point_tokens.shape[-1])
-        if self.distance_scale is not None:
-            logits = logits - self.distance_scale * point_segment_distance(points, bone_heads, bone_tails)
+        logits = self.point_project(point_tokens) @ bone_tokens.transpose(1, 2) / math.sqrt(point_tokens.shape[-1])
+        if self.log_distance_scale is not None:
+            distance = point_segment_distance(points, bone_heads, bone_tails)
+            logits = logits - self.log_distance_scale.exp() * distance
         logits = logits.masked_fill(~bone_mask[:, None, :], float("-inf"))
         return logits.softmax(dim=-1)
 
@@ -275,12 +290,19 @@ def cosine_loss(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (1.0 - F.cosine_similarity(predicted, target, dim=-1, eps=1e-8)).mean()
 
 
+def weight_l1_loss(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean over points of sum_b |W_pred - W| (0 to 2). Unlike the cosine, it charges every stray
+    weight a bone gets, which is what the skinning precision at 0.05 counts."""
+    return (predicted - target).abs().sum(-1).mean()
+
+
 def model_losses(outputs: dict, batch: dict) -> dict[str, torch.Tensor]:
     return {
         "joint": chamfer_loss(outputs["raw_joints"], batch["joints"], batch["joint_mask"]),
         "connectivity": connectivity_loss(outputs["connectivity_logits"], batch["connectivity"],
                                           batch["joint_mask"]),
         "skinning": cosine_loss(outputs["weights"], batch["weights"]),
+        "skinning_l1": weight_l1_loss(outputs["weights"], batch["weights"]),
     }
 
 

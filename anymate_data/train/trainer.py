@@ -56,6 +56,7 @@ class TrainConfig:
     batch_size: int = 16  # the paper's
     learning_rate: float = 1e-3  # the paper uses 1e-4 for 200 epochs; short runs need more
     min_learning_rate_ratio: float = 0.1  # cosine decay to this fraction over `steps`
+    scalar_lr_multiplier: float = 30.0  # for the scalar parameters (see `parameter_groups`)
     grad_clip: float = 1.0
     num_points: int = 1024  # a random subset of each sample's points per step (8192 in the shards)
     buffer_size: int = 256  # shuffle buffer, in samples
@@ -64,7 +65,8 @@ class TrainConfig:
     small_only: bool = False  # train on the paper's `small` subset
     joint_loss_weight: float = 1.0
     connectivity_loss_weight: float = 1.0
-    skinning_loss_weight: float = 1.0
+    skinning_loss_weight: float = 1.0  # the paper's cosine loss
+    skinning_l1_weight: float = 1.0  # an L1 term on the weights besides it (model.weight_l1_loss)
     cluster_eps: float = CLUSTER_EPS
     cluster_min_samples: int = CLUSTER_MIN_SAMPLES
     checkpoint_every: int = 100
@@ -223,13 +225,25 @@ def learning_rate(config: TrainConfig, step: int) -> float:
     return low + 0.5 * (config.learning_rate - low) * (1 + math.cos(math.pi * progress))
 
 
+def parameter_groups(model: RiggingModel, config: TrainConfig) -> list[dict]:
+    """Adam's groups: the scalars (the heads' distance-prior scales) learn `scalar_lr_multiplier`
+    times faster. Adam moves a parameter by about its learning rate per step, whatever its gradient,
+    so at 1e-3 a scalar could drift by only ~0.3 in a 300-step run."""
+    scalars = [p for p in model.parameters() if p.ndim == 0]
+    others = [p for p in model.parameters() if p.ndim > 0]
+    return [{"params": others, "lr_multiplier": 1.0},
+            {"params": scalars, "lr_multiplier": config.scalar_lr_multiplier,
+             "lr": config.learning_rate * config.scalar_lr_multiplier}]
+
+
 def _optimizer_step(model: RiggingModel, batch: dict, optimizer: torch.optim.Optimizer,
                     config: TrainConfig) -> dict[str, float]:
     """One step on one batch; returns the weighted total and each head's loss."""
     losses = model_losses(model(batch), batch)
     total = (config.joint_loss_weight * losses["joint"]
              + config.connectivity_loss_weight * losses["connectivity"]
-             + config.skinning_loss_weight * losses["skinning"])
+             + config.skinning_loss_weight * losses["skinning"]
+             + config.skinning_l1_weight * losses["skinning_l1"])
     optimizer.zero_grad(set_to_none=True)
     total.backward()
     torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
@@ -243,7 +257,7 @@ def _training_loop(model: RiggingModel, dataset: ShardDataset, config: TrainConf
     """Steps until ``config.steps`` or ``config.epochs`` is reached; returns one record per step, whose
     ``epoch`` is the number of passes over the ``train_samples`` rows seen so far (a float)."""
     loader = make_loader(dataset, config.batch_size, config.num_workers)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    optimizer = torch.optim.Adam(parameter_groups(model, config), lr=config.learning_rate)
     model.train()
     history: list[dict] = []
     step, epoch, samples = 0, 0, 0
@@ -256,7 +270,7 @@ def _training_loop(model: RiggingModel, dataset: ShardDataset, config: TrainConf
             data_seconds = time.perf_counter() - waited_since
             compute_started = time.perf_counter()
             for group in optimizer.param_groups:
-                group["lr"] = learning_rate(config, step)
+                group["lr"] = learning_rate(config, step) * group["lr_multiplier"]
             losses = _optimizer_step(model, batch_to(batch, device), optimizer, config)
             if device.type == "cuda":
                 torch.cuda.synchronize()  # so that compute_seconds measures the step, not its launch
@@ -305,7 +319,7 @@ def write_loss_curve(path: Path, history: list[dict]) -> None:
     axes = figure.add_subplot(1, 1, 1)
     steps = [h["step"] for h in history]
     curves = (("loss", "total"), ("joint", "joints (Chamfer)"), ("connectivity", "connectivity (BCE)"),
-              ("skinning", "skinning (1 - cos)"))
+              ("skinning", "skinning (1 - cos)"), ("skinning_l1", "skinning (L1)"))
     for key, label in curves:
         axes.plot(steps, [h[key] for h in history], label=label, linewidth=1.5 if key == "loss" else 1.0)
     axes.set_yscale("log")
