@@ -28,6 +28,7 @@ from pathlib import Path
 
 from benchmarks.bench_extract import SUBSET_FRACTION, _ours
 from benchmarks.common import (
+    BLENDER_WORKER_MODULE,
     WORK,
     Sizes,
     bench_config,
@@ -50,7 +51,7 @@ def _blender_workers() -> set[int]:
     found = set()
     for stat in tree_processes(os.getpid()):
         try:
-            if b"anymate_data.blender.worker" in Path(f"/proc/{stat.pid}/cmdline").read_bytes():
+            if BLENDER_WORKER_MODULE.encode() in Path(f"/proc/{stat.pid}/cmdline").read_bytes():
                 found.add(stat.pid)
         except OSError:
             continue

@@ -277,6 +277,9 @@ def pss_bytes(pid: int) -> int | None:
     return None
 
 
+BLENDER_WORKER_MODULE = "anymate_data.blender.worker"
+
+
 def _command(pid: int) -> str:
     try:
         return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()[:120]
@@ -294,7 +297,12 @@ class TreeMemory:
       shared pages count once per process (an over-estimate).
 
     ``samples`` holds (unix time, PSS bytes, processes) of every poll; ``at_peak`` the processes at the
-    PSS peak. A process whose smaps_rollup cannot be read (a zombie, one exiting) counts 0 in PSS."""
+    PSS peak. A process whose smaps_rollup cannot be read (a zombie, one exiting) counts 0 in PSS.
+
+    Children of a Blender worker are left out of both sums: the only ones are the short-lived forks of
+    its factory reset, whose pages are the worker's own (copy-on-write) until they exec a small shell.
+    The poll reads one process after the other, so a fork landing between the parent's read and the
+    child's made a poll count the worker twice (+35 % on the 1,000-asset pipeline run once)."""
 
     def __init__(self, pid: int, interval_s: float = POLL_INTERVAL_S):
         self.pid, self.interval_s, self.peak, self.peak_rss = pid, interval_s, 0, 0
@@ -307,6 +315,8 @@ class TreeMemory:
     def _poll(self) -> None:
         while not self._stop.is_set():
             tree = tree_processes(self.pid)
+            workers = {s.pid for s in tree if BLENDER_WORKER_MODULE in _command(s.pid)}
+            tree = [s for s in tree if s.parent_pid not in workers]
             pss = [pss_bytes(s.pid) for s in tree]
             total = sum(p or 0 for p in pss)
             self.peak_rss = max(self.peak_rss, sum(s.rss_bytes for s in tree))

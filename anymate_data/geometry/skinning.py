@@ -12,6 +12,7 @@ a mesh posed here matches Blender's evaluated mesh to float noise.
 from __future__ import annotations
 
 import numpy as np
+from scipy.sparse import csr_matrix
 
 # Blender leaves a vertex undeformed unless its total deform weight exceeds this (armature_deform.cc).
 MIN_TOTAL_WEIGHT = 1e-4
@@ -64,22 +65,18 @@ def linear_blend_skinning(
     """
     vertices = np.asarray(vertices, dtype=np.float64)
     matrices = np.asarray(matrices, dtype=np.float64)
-    weight_values = np.asarray(weight_values, dtype=np.float64)
-    n_vertices = vertices.shape[0]
-    rows = np.repeat(np.arange(n_vertices), np.diff(weight_indptr))
-
-    rest = vertices[rows]  # (nnz, 3)
-    chosen = matrices[weight_bones]  # (nnz, 4, 4)
-    moved = np.einsum("nij,nj->ni", chosen[:, :3, :3], rest) + chosen[:, :3, 3]
-    weighted_move = weight_values[:, None] * (moved - rest)
-    # One bincount per axis sums the (vertex, bone) terms per vertex; np.add.at is ~10x slower.
-    displacement = np.column_stack([np.bincount(rows, weights=weighted_move[:, axis], minlength=n_vertices)
-                                    for axis in range(3)])
-
-    totals = np.bincount(rows, weights=weight_values, minlength=n_vertices)
-    deformed = totals > MIN_TOTAL_WEIGHT
+    n_vertices, n_bones = vertices.shape[0], matrices.shape[0]
+    weights = csr_matrix((np.asarray(weight_values, dtype=np.float64), np.asarray(weight_bones),
+                          np.asarray(weight_indptr)), shape=(n_vertices, n_bones))
+    # v + sum_b w_b (M_b v - v) / sum_b w_b  ==  (sum_b w_b M_b / sum_b w_b) v: blend the (3 x 4)
+    # matrices per vertex with one sparse product, then apply one matrix per vertex. Per weight entry
+    # this touches 12 numbers instead of gathering a 4 x 4 matrix and transforming a point.
+    totals = np.asarray(weights.sum(axis=1)).ravel()
+    deformed = np.flatnonzero(totals > MIN_TOTAL_WEIGHT)
+    blended = (weights[deformed] @ matrices[:, :3, :].reshape(n_bones, 12)) / totals[deformed, None]
+    blended = blended.reshape(-1, 3, 4)
     posed = vertices.copy()
-    posed[deformed] += displacement[deformed] / totals[deformed, None]
+    posed[deformed] = np.einsum("nij,nj->ni", blended[:, :, :3], vertices[deformed]) + blended[:, :, 3]
     return posed
 
 
