@@ -73,7 +73,9 @@ def linear_blend_skinning(
     # this touches 12 numbers instead of gathering a 4 x 4 matrix and transforming a point.
     totals = np.asarray(weights.sum(axis=1)).ravel()
     deformed = np.flatnonzero(totals > MIN_TOTAL_WEIGHT)
-    blended = (weights[deformed] @ matrices[:, :3, :].reshape(n_bones, 12)) / totals[deformed, None]
+    if deformed.size < n_vertices:
+        weights = weights[deformed]
+    blended = (weights @ matrices[:, :3, :].reshape(n_bones, 12)) / totals[deformed, None]
     blended = blended.reshape(-1, 3, 4)
     posed = vertices.copy()
     posed[deformed] = np.einsum("nij,nj->ni", blended[:, :, :3], vertices[deformed]) + blended[:, :, 3]
