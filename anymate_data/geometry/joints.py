@@ -30,8 +30,6 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 #: Two bone ends closer than this (in the rig's normalized [-1, 1] space) are one joint. Float32 noise
@@ -100,16 +98,24 @@ def merge_points(
     if n == 0:
         return points.reshape(0, 3), np.zeros(0, dtype=np.int64)
     pairs = cKDTree(points).query_pairs(r=tolerance, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, labels = connected_components(graph, directed=False)
-    # Renumber components by the first index that belongs to them.
-    first = np.full(labels.max() + 1, n, dtype=np.int64)
-    np.minimum.at(first, labels, np.arange(n))
-    order = np.argsort(first, kind="stable")
-    rank = np.empty_like(order)
-    rank[order] = np.arange(order.size)
-    inverse = rank[labels]
-    return points[first[order]], inverse
+    # Union-find with the smallest index as each group's root, so a root is its group's first
+    # appearance. Over joints (a few hundred at most) and their close pairs, plain Python beats
+    # building a scipy graph for connected_components, whose set-up dominated at this size.
+    root = list(range(n))
+
+    def find(i: int) -> int:
+        while root[i] != i:
+            root[i] = root[root[i]]
+            i = root[i]
+        return i
+
+    for a, b in pairs.tolist():
+        ra, rb = find(a), find(b)
+        if ra != rb:
+            root[max(ra, rb)] = min(ra, rb)
+    labels = np.array([find(i) for i in range(n)], dtype=np.int64)
+    first = np.unique(labels)  # ascending = order of first appearance
+    return points[first], np.searchsorted(first, labels)
 
 
 def _is_above(connectivity: np.ndarray, joint: int, start: int) -> bool:

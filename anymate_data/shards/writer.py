@@ -7,6 +7,7 @@ publishes the whole folder at once (temp folder + rename) with `index.json` insi
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 from typing import Iterable
 
@@ -14,7 +15,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from anymate_data.hashing import sha256_file
-from anymate_data.run.atomic import atomic_dir, atomic_path, atomic_write_json, fsync_file
+from anymate_data.run.atomic import atomic_dir, atomic_write_bytes, atomic_write_json, fsync_file
 from anymate_data.shards.schema import SCHEMA_VERSION, TABLES, with_metadata
 
 ROW_GROUP_ROWS = 32  # ~10 MB per row group of 8192-point samples: small enough to stream
@@ -36,11 +37,19 @@ def write_options(schema: pa.Schema) -> dict:
     return {"compression": "zstd", "use_dictionary": text}
 
 
-def write_table_atomic(path: Path, table: pa.Table, name: str) -> None:
-    """One complete Parquet file with the canonical schema of `name`, atomically."""
-    table = table.cast(with_metadata(TABLES[name], name))
-    with atomic_path(Path(path)) as tmp:
-        pq.write_table(table, tmp, row_group_size=ROW_GROUP_ROWS, **write_options(table.schema))
+def write_table_atomic(path: Path, table: pa.Table, name: str) -> str:
+    """One complete Parquet file with the canonical schema of `name`, atomically; returns its sha256.
+
+    The file is encoded in memory first, so its hash comes from the bytes written rather than from
+    reading the file back."""
+    schema = with_metadata(TABLES[name], name)
+    if not table.schema.equals(schema, check_metadata=True):
+        table = table.cast(schema)
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink, row_group_size=ROW_GROUP_ROWS, **write_options(schema))
+    data = memoryview(sink.getvalue())
+    atomic_write_bytes(Path(path), data)
+    return hashlib.sha256(data).hexdigest()
 
 
 class _ShardSequence:

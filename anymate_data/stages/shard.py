@@ -28,8 +28,7 @@ from anymate_data.rig import Rig, read_rig
 from anymate_data.run.layout import RunDir
 from anymate_data.run.records import Record
 from anymate_data.run.tasks import WorkItem
-from anymate_data.shards.schema import MESH_SCHEMA, SAMPLE_SCHEMA
-from anymate_data.hashing import sha256_file
+from anymate_data.shards.schema import MESH_SCHEMA, SAMPLE_SCHEMA, with_metadata
 from anymate_data.shards.writer import pack_shards, write_table_atomic
 from anymate_data.stages.base import Stage, ok_records, read_stage_records
 
@@ -167,11 +166,12 @@ class ShardStage(Stage):
         rows, summary = asset_rows(item.asset_id, rig, p["split"], p["small"], p["provenance"], config)
         samples_path = run.output_path(self.name, item.asset_id, ".samples.parquet")
         mesh_path = run.output_path(self.name, item.asset_id, ".mesh.parquet")
-        write_table_atomic(mesh_path, pa.Table.from_pylist([mesh_row(item.asset_id, rig, p["split"], p["provenance"])],
-                                                           schema=MESH_SCHEMA), "meshes")
-        write_table_atomic(samples_path, pa.Table.from_pylist(rows, schema=SAMPLE_SCHEMA), "samples")
+        mesh = mesh_row(item.asset_id, rig, p["split"], p["provenance"])
+        write_table_atomic(mesh_path, pa.Table.from_pylist([mesh], schema=with_metadata(MESH_SCHEMA, "meshes")), "meshes")
+        samples_hash = write_table_atomic(
+            samples_path, pa.Table.from_pylist(rows, schema=with_metadata(SAMPLE_SCHEMA, "samples")), "samples")
         return Record(item.asset_id, self.name, "ok", output=run.relative(samples_path),
-                      output_hash=sha256_file(samples_path), details={"split": p["split"], **summary})
+                      output_hash=samples_hash, details={"split": p["split"], **summary})
 
     def finalize(self, run: RunDir, config: Config) -> None:
         kept = {r.asset_id for r in ok_records(run, ("filter",))}
