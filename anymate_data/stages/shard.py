@@ -28,7 +28,7 @@ from anymate_data.rig import Rig, read_rig
 from anymate_data.run.layout import RunDir
 from anymate_data.run.records import Record
 from anymate_data.run.tasks import WorkItem
-from anymate_data.shards.schema import MESH_SCHEMA, SAMPLE_SCHEMA, with_metadata
+from anymate_data.shards.schema import MESH_SCHEMA, SAMPLE_SCHEMA
 from anymate_data.shards.writer import pack_shards, write_table_atomic
 from anymate_data.stages.base import Stage, ok_records, read_stage_records
 
@@ -167,9 +167,8 @@ class ShardStage(Stage):
         samples_path = run.output_path(self.name, item.asset_id, ".samples.parquet")
         mesh_path = run.output_path(self.name, item.asset_id, ".mesh.parquet")
         mesh = mesh_row(item.asset_id, rig, p["split"], p["provenance"])
-        write_table_atomic(mesh_path, pa.Table.from_pylist([mesh], schema=with_metadata(MESH_SCHEMA, "meshes")), "meshes")
-        samples_hash = write_table_atomic(
-            samples_path, pa.Table.from_pylist(rows, schema=with_metadata(SAMPLE_SCHEMA, "samples")), "samples")
+        write_table_atomic(mesh_path, pa.Table.from_pylist([mesh], schema=MESH_SCHEMA), "meshes")
+        samples_hash = write_table_atomic(samples_path, pa.Table.from_pylist(rows, schema=SAMPLE_SCHEMA), "samples")
         return Record(item.asset_id, self.name, "ok", output=run.relative(samples_path),
                       output_hash=samples_hash, details={"split": p["split"], **summary})
 

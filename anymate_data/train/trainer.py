@@ -231,9 +231,9 @@ def parameter_groups(model: RiggingModel, config: TrainConfig) -> list[dict]:
     so at 1e-3 a scalar could drift by only ~0.3 in a 300-step run."""
     scalars = [p for p in model.parameters() if p.ndim == 0]
     others = [p for p in model.parameters() if p.ndim > 0]
+    # The training loop sets each group's lr before every step, from its multiplier.
     return [{"params": others, "lr_multiplier": 1.0},
-            {"params": scalars, "lr_multiplier": config.scalar_lr_multiplier,
-             "lr": config.learning_rate * config.scalar_lr_multiplier}]
+            {"params": scalars, "lr_multiplier": config.scalar_lr_multiplier}]
 
 
 def _optimizer_step(model: RiggingModel, batch: dict, optimizer: torch.optim.Optimizer,
