@@ -5,8 +5,8 @@ On the rigs that the extract benchmark left (real and synthetic), each treated a
 
 * **ours**: ``ShardStage().process(...)``: read the rig, ``sample_surface_points`` (8192 points,
   area-weighted faces, barycentric points, face normals, interpolated and renormalized weights), tail
-  repair, joints and connectivity, pose selection + LBS-posed samples, the mesh row, two Parquet
-  files written atomically, their sha256.
+  repair, joints and connectivity, pose selection + LBS-posed samples, the mesh row, the two
+  per-asset tables (Arrow IPC, zstd) written atomically, their sha256.
 * **python loop**: the public reference pipeline's way (Anymate's ``Dataset_process.py``,
   ``process_to_tensor`` without its voxel grid), run once for each sample ours makes of the asset
   (the rest pose and the same keyframes; the reference re-runs it per exported keyframe): see
@@ -25,6 +25,8 @@ rigs (PRODUCT: shard is never the bottleneck).
 
 Write throughput: ``pack_shards`` (what ``shard``'s finalize runs) over the per-asset tables written
 above, into zstd shards with the index: MB/s of shards written and samples/s.
+``shard_with_pack_vs_python_loop`` charges each asset its share of that packing too (ours per asset +
+pack time / assets): the whole stage, from rigs to the published shards.
 """
 
 from __future__ import annotations
@@ -225,7 +227,7 @@ def run(sizes: Sizes | None = None) -> dict:
     from anymate_data.geometry.sampling import asset_seed, sample_surface_points
     from anymate_data.rig import read_rig
     from anymate_data.run.tasks import WorkItem
-    from anymate_data.shards.writer import pack_shards
+    from anymate_data.shards.writer import ASSET_TABLE_SUFFIX, pack_shards
     from anymate_data.stages.shard import ShardStage
 
     sizes = sizes or Sizes()
@@ -286,8 +288,8 @@ def run(sizes: Sizes | None = None) -> dict:
     tables = []
     for a in assets:
         run, asset_id = a["run"], a["item"].asset_id
-        tables.append((asset_id, "train", run.output_path("shard", asset_id, ".samples.parquet"),
-                       run.output_path("shard", asset_id, ".mesh.parquet")))
+        tables.append((asset_id, "train", run.output_path("shard", asset_id, f".samples{ASSET_TABLE_SUFFIX}"),
+                       run.output_path("shard", asset_id, f".mesh{ASSET_TABLE_SUFFIX}")))
     write_s, shard_bytes, rows = [], 0, 0
     for r in range(repeats + 1):
         out = WORK / "shard-write" / f"shards-{r}"
@@ -302,6 +304,8 @@ def run(sizes: Sizes | None = None) -> dict:
     return {
         "figures": {
             "shard_vs_python_loop": figure([reference[0] / o for o in ours], "x (speedup)"),
+            "shard_with_pack_vs_python_loop": figure(
+                [reference[0] / (o + w / n) for o, w in zip(ours, write_s)], "x (speedup)"),
             "shard_vs_lean_python_loop": figure(ratios(loop, ours), "x (speedup)"),
             "sampling_vs_python_loop": figure(ratios(loop, sampling), "x (speedup)"),
             "shard_seconds_per_asset": figure(ours, "s"),

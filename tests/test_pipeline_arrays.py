@@ -4,7 +4,6 @@ with the right reason and value, clean assets all survive, shards validate and a
 import json
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 
 from anymate_data.config import Config
@@ -16,6 +15,7 @@ from anymate_data.rig import read_rig
 from anymate_data.run.layout import RunDir
 from anymate_data.shards.reader import iter_samples
 from anymate_data.shards.validate import validate_shards
+from anymate_data.shards.writer import ASSET_TABLE_SUFFIX, read_asset_table
 from anymate_data.stages.base import read_stage_records
 from anymate_data.stages.filter import FilterStage
 from anymate_data.stages.measure import MeasureStage
@@ -119,7 +119,7 @@ def test_posed_sample_points_are_the_skinned_mesh(built):
     """A posed sample's points lie on the LBS-posed mesh (re-normalized), at the rest sample's faces."""
     run, ids, _ = built
     train = sorted(r.asset_id for r in read_stage_records(run, "filter") if r.details.get("split") == "train")
-    rows = pq.read_table(next((run.stage_dir("shard") / "outputs").rglob(f"{train[0]}.samples.parquet"))).to_pylist()
+    rows = read_asset_table(run.output_path("shard", train[0], f".samples{ASSET_TABLE_SUFFIX}")).to_pylist()
     rest, posed = rows[0], [r for r in rows if r["pose"] == "keyframe"]
     assert posed, "the chain rigs' bends are far above the pose-variation threshold"
     sample = posed[0]

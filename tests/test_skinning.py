@@ -78,6 +78,19 @@ def test_lbs_with_identity_matrices_is_the_rest_mesh():
     np.testing.assert_allclose(posed, vertices, atol=1e-12)
 
 
+
+def test_lbs_of_several_poses_at_once_is_each_pose_on_its_own():
+    rng = np.random.default_rng(1)
+    vertices = rng.normal(size=(40, 3))
+    rows = [[(b, float(w)) for b, w in zip(rng.choice(5, 3, replace=False), rng.random(3))] for _ in range(39)] + [[]]
+    poses = np.tile(np.eye(4), (3, 5, 1, 1))
+    poses[..., :3, :] += rng.normal(scale=0.3, size=(3, 5, 3, 4))
+    together = linear_blend_skinning(vertices, *csr(rows), poses)
+    assert together.shape == (3, 40, 3)
+    for k in range(3):
+        np.testing.assert_allclose(together[k], linear_blend_skinning(vertices, *csr(rows), poses[k]), atol=1e-12)
+    np.testing.assert_array_equal(together[:, -1], np.tile(vertices[-1], (3, 1)))  # unweighted: at rest
+
 def test_normalize_skin_weights_builds_sorted_normalized_rows_and_keeps_the_original_sums():
     vertex = np.array([2, 0, 0, 2, 1])
     bone = np.array([1, 3, 0, 0, 2])

@@ -12,8 +12,8 @@ and the project's pin (trimesh >= 4.0) admits versions we have not checked for `
 This module needs ~20 lines of numpy and gives those guarantees directly.
 
 Weights. A point's weight for bone j is ``sum_k bary_k * w(corner_k, j)`` over the triangle's three
-corners, computed in float32 on a dense (V, B) copy of the vertex weights (<= 16 MB within the
-filter's limits), then renormalized to sum to 1 and returned as CSR arrays. Corners without weights contribute nothing,
+corners, computed in float32 as one sparse product (`point_weights`), negatives clipped to 0, then
+renormalized to sum to 1 and returned as CSR arrays. Corners without weights contribute nothing,
 so a point with one weighted corner takes that corner's weights. A point none of whose corners (with
 non-zero barycentric) carries weight takes the weights of the *nearest weighted vertex* (Euclidean)
 and is flagged in ``weight_fallback``; if the mesh has no weighted vertex at all, such rows stay empty.
@@ -28,6 +28,7 @@ import dataclasses
 import hashlib
 
 import numpy as np
+import scipy.sparse
 from scipy.spatial import cKDTree
 
 #: Points per asset (the paper's 8192).
@@ -91,7 +92,7 @@ def densify_weights(indptr: np.ndarray, bones: np.ndarray, values: np.ndarray, n
     return dense
 
 
-def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise cross product of (n, 3) arrays (column arithmetic: ~3x faster than np.cross here)."""
     return np.column_stack(
         [
@@ -107,7 +108,7 @@ def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     v0 = vertices[faces[:, 0]]
-    doubled = _cross_rows(vertices[faces[:, 1]] - v0, vertices[faces[:, 2]] - v0)
+    doubled = cross_rows(vertices[faces[:, 1]] - v0, vertices[faces[:, 2]] - v0)
     return 0.5 * np.sqrt(np.einsum("ij,ij->i", doubled, doubled))
 
 
@@ -156,54 +157,38 @@ def sample_faces(
     return face_index, barycentric
 
 
-def vertex_weight_matrix(
-    weight_indptr: np.ndarray, weight_bones: np.ndarray, weight_values: np.ndarray, n_bones: int
-) -> np.ndarray:
-    """CSR per-vertex weights -> dense (V, n_bones) float32 (a bone listed twice in a row is summed).
+def point_weights(
+    corner_vertices: np.ndarray, coefficients: np.ndarray, vertex_weights: scipy.sparse.csr_matrix
+) -> scipy.sparse.csr_matrix:
+    """``sum_k coefficients[:, k] * vertex_weights[corner_vertices[:, k]]``, negatives clipped to 0.
 
-    Dense on purpose: with the filter's limits (V < 65535, B < 64) this is at most 16 MB, and gathering
-    dense rows is several times faster than a sparse product plus index sorting for 8192 points.
-    """
-    indptr = np.asarray(weight_indptr, dtype=np.int64)
-    n_vertices, n_bones = indptr.size - 1, int(n_bones)
-    rows = np.repeat(np.arange(n_vertices), np.diff(indptr))
-    flat = rows * n_bones + np.asarray(weight_bones, dtype=np.int64)
-    dense = np.bincount(flat, weights=np.asarray(weight_values, np.float64), minlength=n_vertices * n_bones)
-    return dense.astype(np.float32).reshape(n_vertices, n_bones)
-
-
-def interpolate_weights(
-    faces: np.ndarray, face_index: np.ndarray, barycentric: np.ndarray, vertex_weights: np.ndarray
-) -> np.ndarray:
-    """Barycentric interpolation of per-vertex weights, not renormalized.
+    One sparse product, (n x V, k entries per row) @ (V x B): it touches only the stored weights of
+    the corners, never a dense (V, B) or (n, B) array (2x faster than gathering dense rows for 8192
+    points). Accumulates in float32; bones ascending within a row; a bone listed twice in a vertex's
+    row is summed.
 
     Parameters
     ----------
-    faces : (F, 3) int
-    face_index : (n,) int
-    barycentric : (n, 3) float
-    vertex_weights : (V, B) float, from `vertex_weight_matrix`
-
-    Returns
-    -------
-    (n, B) in vertex_weights' dtype, ``sum_k barycentric[:, k] * vertex_weights[faces[face_index, k]]``.
+    corner_vertices : (n, k) int
+    coefficients : (n, k) float
+    vertex_weights : (V, B) CSR float32
     """
-    corner_vertices = np.asarray(faces, dtype=np.int64)[face_index]  # (n, 3)
-    barycentric = np.asarray(barycentric).astype(vertex_weights.dtype)
-    weights = barycentric[:, 0, None] * vertex_weights[corner_vertices[:, 0]]
-    weights += barycentric[:, 1, None] * vertex_weights[corner_vertices[:, 1]]
-    weights += barycentric[:, 2, None] * vertex_weights[corner_vertices[:, 2]]
+    n, k = corner_vertices.shape
+    interpolation = scipy.sparse.csr_matrix(
+        (np.asarray(coefficients, dtype=np.float32).reshape(-1), np.asarray(corner_vertices).reshape(-1),
+         np.arange(0, n * k + 1, k)),
+        shape=(n, vertex_weights.shape[0]),
+    )
+    weights = interpolation @ vertex_weights
+    weights.sum_duplicates()  # also sorts the bones of each row
+    np.maximum(weights.data, 0.0, out=weights.data)
     return weights
 
 
-def sparse_rows(dense: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Dense (n, B) -> CSR (indptr (n+1,) int64, bones (nnz,) int32, values (nnz,) same dtype);
-    bones ascending within a row, zeros dropped."""
-    n, n_bones = dense.shape
-    flat = np.flatnonzero(dense != 0)  # row-major: rows ascending, bones ascending within a row
-    rows = flat // max(n_bones, 1)
-    indptr = np.searchsorted(rows, np.arange(n + 1)).astype(np.int64)
-    return indptr, (flat - rows * n_bones).astype(np.int32), dense.reshape(-1)[flat]
+def _row_sums(matrix: scipy.sparse.csr_matrix) -> np.ndarray:
+    """(n,) float64 sums of a CSR matrix's rows."""
+    rows = np.repeat(np.arange(matrix.shape[0]), np.diff(matrix.indptr))
+    return np.bincount(rows, weights=matrix.data.astype(np.float64), minlength=matrix.shape[0])
 
 
 def sample_surface_points(
@@ -242,21 +227,31 @@ def sample_surface_points(
 
     corners = vertices[faces[face_index]]  # (n, 3, 3)
     points = np.einsum("ni,nij->nj", barycentric, corners)
-    normals = _cross_rows(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normals = cross_rows(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
 
-    vertex_weights = vertex_weight_matrix(weight_indptr, weight_bones, weight_values, n_bones)
-    weights = np.maximum(interpolate_weights(faces, face_index, barycentric, vertex_weights), 0.0)
-    row_sum = weights.sum(axis=1, dtype=np.float64)
+    vertex_weights = scipy.sparse.csr_matrix(
+        (np.asarray(weight_values, dtype=np.float32), np.asarray(weight_bones), np.asarray(weight_indptr)),
+        shape=(vertices.shape[0], int(n_bones)),
+    )
+    corner_vertices, coefficients = faces[face_index], barycentric
+    weights = point_weights(corner_vertices, coefficients, vertex_weights)
+    row_sum = _row_sums(weights)
     fallback = row_sum <= 0.0
     if np.any(fallback):
-        weighted = np.flatnonzero(vertex_weights.sum(axis=1) > 0.0)
+        weighted = np.flatnonzero(_row_sums(vertex_weights) > 0.0)
         if weighted.size:
             _, nearest = cKDTree(vertices[weighted]).query(points[fallback], k=1)
-            weights[fallback] = np.maximum(vertex_weights[weighted[nearest]], 0.0)
-            row_sum = weights.sum(axis=1, dtype=np.float64)
-    weights /= np.where(row_sum > 0.0, row_sum, 1.0)[:, None]
-    indptr, bones, values = sparse_rows(weights)
+            # A fallback point takes its nearest weighted vertex's row whole.
+            corner_vertices, coefficients = corner_vertices.copy(), coefficients.copy()
+            corner_vertices[fallback] = weighted[nearest][:, None]
+            coefficients[fallback] = (1.0, 0.0, 0.0)
+            weights = point_weights(corner_vertices, coefficients, vertex_weights)
+            row_sum = _row_sums(weights)
+    divisor = np.repeat(np.where(row_sum > 0.0, row_sum, 1.0), np.diff(weights.indptr))
+    weights.data = (weights.data / divisor).astype(np.float32)
+    weights.eliminate_zeros()
+    indptr, bones, values = weights.indptr.astype(np.int64), weights.indices.astype(np.int32), weights.data
 
     return SurfaceSample(
         points=points.astype(np.float32),

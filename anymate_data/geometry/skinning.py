@@ -60,26 +60,32 @@ def linear_blend_skinning(
 
     vertices : (V, 3) float; weight_indptr : (V+1,) int; weight_bones : (nnz,) int;
     weight_values : (nnz,) float; matrices : (B, 4, 4) float skinning matrices (rest -> posed, the
-    same space as `vertices`). Returns (V, 3) float64. Rows whose total weight is not above
-    MIN_TOTAL_WEIGHT (including empty rows) stay at rest, as in Blender.
+    same space as `vertices`), or (K, B, 4, 4) for K poses at once. Returns (V, 3) float64, or
+    (K, V, 3). Rows whose total weight is not above MIN_TOTAL_WEIGHT (including empty rows) stay at
+    rest, as in Blender.
     """
     vertices = np.asarray(vertices, dtype=np.float64)
     matrices = np.asarray(matrices, dtype=np.float64)
-    n_vertices, n_bones = vertices.shape[0], matrices.shape[0]
+    single = matrices.ndim == 3
+    poses = matrices[None] if single else matrices  # (K, B, 4, 4)
+    n_poses, n_bones = poses.shape[:2]
+    n_vertices = vertices.shape[0]
     weights = csr_matrix((np.asarray(weight_values, dtype=np.float64), np.asarray(weight_bones),
                           np.asarray(weight_indptr)), shape=(n_vertices, n_bones))
     # v + sum_b w_b (M_b v - v) / sum_b w_b  ==  (sum_b w_b M_b / sum_b w_b) v: blend the (3 x 4)
-    # matrices per vertex with one sparse product, then apply one matrix per vertex. Per weight entry
-    # this touches 12 numbers instead of gathering a 4 x 4 matrix and transforming a point.
+    # matrices per vertex with one sparse product (all poses side by side), then apply one matrix per
+    # vertex. Per weight entry this touches 12 numbers per pose instead of gathering a 4 x 4 matrix
+    # and transforming a point.
     totals = np.asarray(weights.sum(axis=1)).ravel()
     deformed = np.flatnonzero(totals > MIN_TOTAL_WEIGHT)
     if deformed.size < n_vertices:
         weights = weights[deformed]
-    blended = (weights @ matrices[:, :3, :].reshape(n_bones, 12)) / totals[deformed, None]
-    blended = blended.reshape(-1, 3, 4)
-    posed = vertices.copy()
-    posed[deformed] = np.einsum("nij,nj->ni", blended[:, :, :3], vertices[deformed]) + blended[:, :, 3]
-    return posed
+    columns = poses[:, :, :3, :].transpose(1, 0, 2, 3).reshape(n_bones, n_poses * 12)
+    blended = ((weights @ columns) / totals[deformed, None]).reshape(-1, n_poses, 3, 4)
+    posed = np.repeat(vertices[None], n_poses, axis=0)
+    posed[:, deformed] = (np.einsum("nkij,nj->kni", blended[..., :3], vertices[deformed])
+                          + blended[..., 3].transpose(1, 0, 2))
+    return posed[0] if single else posed
 
 
 def prune_unweighted_bones(parents: np.ndarray, used: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,8 +1,13 @@
 """Streaming shard writing: per-asset tables in, complete zstd shards and an index out.
 
-`pack_shards` reads the per-asset sample and mesh tables one at a time (memory: one asset plus one
-row group), writes each split's rows into shards of at most `rows_per_shard` rows, ordered by id, and
-publishes the whole folder at once (temp folder + rename) with `index.json` inside it.
+The shard stage writes each asset's rows as a per-asset table (`write_asset_table`): an Arrow IPC
+file, zstd-compressed. `pack_shards` reads them back one at a time (memory: one asset plus one row
+group), writes each split's rows into Parquet shards of at most `rows_per_shard` rows, ordered by id,
+and publishes the whole folder at once (temp folder + rename) with `index.json` inside it.
+
+Per-asset tables are Arrow IPC rather than Parquet because they are a spool that packing re-encodes:
+at the same size (zstd), IPC encodes ~3x faster (no list levels, pages or statistics), so each row
+gets one Parquet encoding, the shard's.
 """
 
 from __future__ import annotations
@@ -37,19 +42,30 @@ def write_options(schema: pa.Schema) -> dict:
     return {"compression": "zstd", "use_dictionary": text}
 
 
-def write_table_atomic(path: Path, table: pa.Table, name: str) -> str:
-    """One complete Parquet file with the canonical schema of `name`, atomically; returns its sha256.
+ASSET_TABLE_SUFFIX = ".arrow"
+
+
+def write_asset_table(path: Path, table: pa.Table, name: str) -> str:
+    """One asset's rows of table `name` (canonical schema) as an Arrow IPC file, atomically; returns its sha256.
 
     The file is encoded in memory first, so its hash comes from the bytes written rather than from
     reading the file back."""
     schema = with_metadata(TABLES[name], name)
     if not table.schema.equals(schema, check_metadata=True):
-        table = table.cast(schema)
+        # Same types without the metadata (from_pylist with the plain schema): only the metadata changes.
+        table = table.replace_schema_metadata(schema.metadata) if table.schema.equals(schema) else table.cast(schema)
     sink = pa.BufferOutputStream()
-    pq.write_table(table, sink, row_group_size=ROW_GROUP_ROWS, **write_options(schema))
+    with pa.ipc.new_file(sink, schema, options=pa.ipc.IpcWriteOptions(compression="zstd")) as writer:
+        writer.write_table(table)
     data = memoryview(sink.getvalue())
     atomic_write_bytes(Path(path), data)
     return hashlib.sha256(data).hexdigest()
+
+
+def read_asset_table(path: Path) -> pa.Table:
+    """A per-asset table written by `write_asset_table`."""
+    with pa.OSFile(str(path), "rb") as source:
+        return pa.ipc.open_file(source).read_all()
 
 
 class _ShardSequence:
@@ -111,7 +127,7 @@ def pack_shards(out: Path, assets: Iterable[tuple[str, str, Path, Path]], rows_p
                 key = (table, split)
                 if key not in sequences:
                     sequences[key] = _ShardSequence(tmp, table, split, rows_per_shard)
-                sequences[key].write(pq.read_table(path).sort_by("sample_id" if table == "samples" else "asset_id"))
+                sequences[key].write(read_asset_table(path).sort_by("sample_id" if table == "samples" else "asset_id"))
         shards = [entry for key in sorted(sequences) for entry in sequences[key].close()]
         index = {"schema_version": SCHEMA_VERSION, "shards": shards, **(extra_index or {})}
         atomic_write_json(tmp / "index.json", index)

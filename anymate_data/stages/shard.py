@@ -6,7 +6,7 @@ asset, add up to `max_poses` keyframe poses chosen by pose variation (anymate_da
 the mesh is posed by linear blend skinning with the rig's own weights and matrices, the points keep
 their rest-pose surface positions (same faces and barycentric coordinates, so weights carry over
 exactly), the bones move with their own matrices, and the posed sample is re-centered and re-scaled
-into [-1, 1] before its tails are repaired. Each asset's rows go to a per-asset Parquet file; once
+into [-1, 1] before its tails are repaired. Each asset's rows go to per-asset tables (Arrow IPC); once
 all tasks are done, `finalize` packs them into the shards (anymate_data/shards/writer.py) with the
 index, and the shards replace the previous ones whole.
 """
@@ -21,7 +21,7 @@ import pyarrow as pa
 from anymate_data.config import Config
 from anymate_data.geometry.joints import joints_and_connectivity
 from anymate_data.geometry.poses import normalize_to_unit_box, posed_bones, select_keyframes
-from anymate_data.geometry.sampling import asset_seed, sample_surface_points
+from anymate_data.geometry.sampling import asset_seed, cross_rows, sample_surface_points
 from anymate_data.geometry.skinning import linear_blend_skinning
 from anymate_data.geometry.tails import repair_tails
 from anymate_data.rig import Rig, read_rig
@@ -29,7 +29,7 @@ from anymate_data.run.layout import RunDir
 from anymate_data.run.records import Record
 from anymate_data.run.tasks import WorkItem
 from anymate_data.shards.schema import MESH_SCHEMA, SAMPLE_SCHEMA
-from anymate_data.shards.writer import pack_shards, write_table_atomic
+from anymate_data.shards.writer import ASSET_TABLE_SUFFIX, pack_shards, write_asset_table
 from anymate_data.stages.base import Stage, ok_records, read_stage_records
 
 PROVENANCE_COLUMNS = {"source": "source", "file_identifier": "fileIdentifier", "license": "license",
@@ -89,17 +89,21 @@ class SampledCorners:
                    corners.reshape(-1, 3))
 
 
-def posed_surface(corners: SampledCorners, matrices: np.ndarray, sample) -> tuple[np.ndarray, np.ndarray]:
-    """The rest sample's surface points and face normals on the mesh posed by `matrices` (B, 4, 4)."""
+def posed_surfaces(corners: SampledCorners, matrices: np.ndarray, sample) -> tuple[np.ndarray, np.ndarray]:
+    """The rest sample's surface points and face normals on the mesh posed by each of `matrices`
+    (K, B, 4, 4): two (K, N, 3) float64 arrays."""
     posed = linear_blend_skinning(corners.vertices, corners.weight_indptr, corners.weight_bones,
-                                  corners.weight_values, matrices)
-    triangles = posed[corners.corners]  # (N, 3, 3)
-    points = np.einsum("ni,nij->nj", sample.barycentric.astype(np.float64), triangles)
-    normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
-    length = np.linalg.norm(normals, axis=1, keepdims=True)
+                                  corners.weight_values, matrices)  # (K, U, 3)
+    p0, p1, p2 = (posed[:, corners.corners[:, k]].reshape(-1, 3) for k in range(3))  # (K * N, 3)
+    bary = np.tile(sample.barycentric.astype(np.float64), (matrices.shape[0], 1))
+    points = bary[:, 0, None] * p0 + bary[:, 1, None] * p1 + bary[:, 2, None] * p2
+    normals = cross_rows(p1 - p0, p2 - p0)
+    length = np.sqrt(np.einsum("ij,ij->i", normals, normals))[:, None]
     # A face collapsed by the pose has no normal of its own: keep the rest normal there.
-    normals = np.where(length > 0, normals / np.where(length > 0, length, 1.0), sample.normals)
-    return points, normals
+    rest = np.tile(sample.normals, (matrices.shape[0], 1))
+    normals = np.where(length > 0, normals / np.where(length > 0, length, 1.0), rest)
+    shape = (matrices.shape[0], -1, 3)
+    return points.reshape(shape), normals.reshape(shape)
 
 
 def asset_rows(asset_id: str, rig: Rig, split: str, small: bool, provenance: dict, config: Config) -> tuple[list[dict], dict]:
@@ -114,9 +118,10 @@ def asset_rows(asset_id: str, rig: Rig, split: str, small: bool, provenance: dic
     if split == "train" and rig.n_poses and s.max_poses:
         heads_k, tails_k = posed_bones(rig.bone_heads, rig.bone_tails, rig.pose_matrices)
         chosen, _ = select_keyframes(rig.bone_heads, heads_k, s.max_poses, s.min_pose_variation)
-        corners = SampledCorners.of(rig, sample.face_index) if chosen.size else None
-        for k in chosen:
-            points, normals = posed_surface(corners, rig.pose_matrices[k], sample)
+    if chosen.size:
+        posed_points, posed_normals = posed_surfaces(SampledCorners.of(rig, sample.face_index),
+                                                     rig.pose_matrices[chosen], sample)
+        for k, points, normals in zip(chosen, posed_points, posed_normals):
             center, scale = normalize_to_unit_box(points)
             action = str(rig.action_names[rig.pose_action[k]])
             frame = float(rig.pose_frame[k])
@@ -150,7 +155,8 @@ class ShardStage(Stage):
 
     def output_options(self, config: Config) -> dict:
         s = config.shard
-        return {"points": s.points, "seed": s.seed, "max_poses": s.max_poses, "min_pose_variation": s.min_pose_variation}
+        return {"points": s.points, "seed": s.seed, "max_poses": s.max_poses, "min_pose_variation": s.min_pose_variation,
+                "asset_tables": ASSET_TABLE_SUFFIX}
 
     def work_items(self, run: RunDir, config: Config) -> list[WorkItem]:
         return [
@@ -164,11 +170,11 @@ class ShardStage(Stage):
         p = item.payload
         rig = read_rig(run.absolute(p["rig"]))
         rows, summary = asset_rows(item.asset_id, rig, p["split"], p["small"], p["provenance"], config)
-        samples_path = run.output_path(self.name, item.asset_id, ".samples.parquet")
-        mesh_path = run.output_path(self.name, item.asset_id, ".mesh.parquet")
+        samples_path = run.output_path(self.name, item.asset_id, f".samples{ASSET_TABLE_SUFFIX}")
+        mesh_path = run.output_path(self.name, item.asset_id, f".mesh{ASSET_TABLE_SUFFIX}")
         mesh = mesh_row(item.asset_id, rig, p["split"], p["provenance"])
-        write_table_atomic(mesh_path, pa.Table.from_pylist([mesh], schema=MESH_SCHEMA), "meshes")
-        samples_hash = write_table_atomic(samples_path, pa.Table.from_pylist(rows, schema=SAMPLE_SCHEMA), "samples")
+        write_asset_table(mesh_path, pa.Table.from_pylist([mesh], schema=MESH_SCHEMA), "meshes")
+        samples_hash = write_asset_table(samples_path, pa.Table.from_pylist(rows, schema=SAMPLE_SCHEMA), "samples")
         return Record(item.asset_id, self.name, "ok", output=run.relative(samples_path),
                       output_hash=samples_hash, details={"split": p["split"], **summary})
 
@@ -176,7 +182,7 @@ class ShardStage(Stage):
         kept = {r.asset_id for r in ok_records(run, ("filter",))}
         assets = [
             (r.asset_id, r.details["split"], run.absolute(r.output),
-             run.output_path(self.name, r.asset_id, ".mesh.parquet"))
+             run.output_path(self.name, r.asset_id, f".mesh{ASSET_TABLE_SUFFIX}"))
             for r in read_stage_records(run, self.name) if r.status == "ok" and r.asset_id in kept
         ]
         filter_records = read_stage_records(run, "filter")
