@@ -76,37 +76,30 @@ def test_model_beats_the_mean_skeleton_and_uniform_weights_on_held_back_assets(t
     assert model["skin_ce"] < baselines["uniform_weights"]["skin_ce"]
 
 
-def _test_set_skinning(model, shards) -> dict:
-    from anymate_data.train.loader import ShardDataset, collate_samples
-    from anymate_data.train.metrics import MetricAccumulator, skinning_metrics
-    from anymate_data.train.sources import RowFilter
-
-    batch = collate_samples(list(ShardDataset(shards, RowFilter(split="test"), num_points=256, shuffle=False)))
-    scores = MetricAccumulator()
-    for i, predicted in enumerate(model.predict(batch)):
-        bones = int(batch["bone_mask"][i].sum())
-        scores.add(skinning_metrics(predicted["weights"], batch["weights"][i, :, :bones].numpy()))
-    return scores.means()
-
-
-def test_skinning_learns_beyond_its_distance_prior_and_beats_the_nearest_bone(trained, shards):
+def test_skinning_learns_beyond_its_distance_prior_and_beats_the_nearest_bone(trained, shards, tmp_path):
     import torch
 
+    from anymate_data.train.baselines import MeanSkeleton
     from anymate_data.train.model import ModelConfig, RiggingModel
-    from anymate_data.train.trainer import load_checkpoint
+    from anymate_data.train.trainer import TrainConfig, evaluate, load_checkpoint, save_checkpoint
 
     out, summary = trained
+    # The untrained model (the distance prior alone), saved with the trained run's settings, is scored
+    # by the same `evaluate` on the same test samples.
+    _, payload = load_checkpoint(out / "last.pt")
     torch.manual_seed(0)
-    untrained = _test_set_skinning(RiggingModel(ModelConfig(**TINY_MODEL)).eval(), shards)
-    learned = _test_set_skinning(load_checkpoint(out / "last.pt")[0], shards)
+    save_checkpoint(tmp_path / "untrained.pt", RiggingModel(ModelConfig(**TINY_MODEL)).eval(), 0,
+                    TrainConfig(**payload["train_config"]), MeanSkeleton.from_dict(payload["mean_skeleton"]),
+                    frozenset())
+    untrained = evaluate(tmp_path / "untrained.pt", shards)["model"]
+    learned = summary["metrics"]["model"]
     assert learned["skin_cos"] > untrained["skin_cos"]
     assert learned["skin_mae"] < untrained["skin_mae"]
     assert learned["skin_ce"] < untrained["skin_ce"]
     nearest = summary["metrics"]["baselines"]["nearest_bone"]
-    model = summary["metrics"]["model"]
-    assert model["skin_cos"] > nearest["skin_cos"]
-    assert model["skin_mae"] < nearest["skin_mae"]
-    assert model["skin_ce"] < nearest["skin_ce"]
+    assert learned["skin_cos"] > nearest["skin_cos"]
+    assert learned["skin_mae"] < nearest["skin_mae"]
+    assert learned["skin_ce"] < nearest["skin_ce"]
 
 
 def test_evaluate_json_has_the_product_keys_and_matches_metrics_json(trained, shards):

@@ -52,6 +52,7 @@ from pathlib import Path
 
 import bpy
 
+from anymate_data.blender.worker import reset_blender
 from anymate_data.errors import AssetFailed
 from anymate_data.gltf_refs import check_gltf_references, read_gltf_document
 
@@ -82,8 +83,7 @@ class ImportedAsset:
 
 def reset_scene() -> None:
     """Factory settings with an empty scene; script auto-execution stays off."""
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    bpy.context.preferences.filepaths.use_scripts_auto_execute = False
+    reset_blender(bpy)
 
 
 def import_asset(path: Path, asset_root: Path) -> ImportedAsset:
