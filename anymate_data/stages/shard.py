@@ -92,18 +92,18 @@ class SampledCorners:
 def posed_surfaces(corners: SampledCorners, matrices: np.ndarray, sample) -> tuple[np.ndarray, np.ndarray]:
     """The rest sample's surface points and face normals on the mesh posed by each of `matrices`
     (K, B, 4, 4): two (K, N, 3) float64 arrays."""
+    n_poses = matrices.shape[0]
     posed = linear_blend_skinning(corners.vertices, corners.weight_indptr, corners.weight_bones,
                                   corners.weight_values, matrices)  # (K, U, 3)
     p0, p1, p2 = (posed[:, corners.corners[:, k]].reshape(-1, 3) for k in range(3))  # (K * N, 3)
-    bary = np.tile(sample.barycentric.astype(np.float64), (matrices.shape[0], 1))
+    bary = np.tile(sample.barycentric.astype(np.float64), (n_poses, 1))
     points = bary[:, 0, None] * p0 + bary[:, 1, None] * p1 + bary[:, 2, None] * p2
     normals = cross_rows(p1 - p0, p2 - p0)
     length = np.sqrt(np.einsum("ij,ij->i", normals, normals))[:, None]
     # A face collapsed by the pose has no normal of its own: keep the rest normal there.
-    rest = np.tile(sample.normals, (matrices.shape[0], 1))
+    rest = np.tile(sample.normals, (n_poses, 1))
     normals = np.where(length > 0, normals / np.where(length > 0, length, 1.0), rest)
-    shape = (matrices.shape[0], -1, 3)
-    return points.reshape(shape), normals.reshape(shape)
+    return points.reshape(n_poses, -1, 3), normals.reshape(n_poses, -1, 3)
 
 
 def asset_rows(asset_id: str, rig: Rig, split: str, small: bool, provenance: dict, config: Config) -> tuple[list[dict], dict]:
