@@ -45,15 +45,21 @@ def write_options(schema: pa.Schema) -> dict:
 ASSET_TABLE_SUFFIX = ".arrow"
 
 
+def conform(table: pa.Table, schema: pa.Schema) -> pa.Table:
+    """`table` with exactly `schema` (metadata included), cast only where the types differ."""
+    if table.schema.equals(schema, check_metadata=True):
+        return table
+    # Same types without the metadata (from_pylist with the plain schema): only the metadata changes.
+    return table.replace_schema_metadata(schema.metadata) if table.schema.equals(schema) else table.cast(schema)
+
+
 def write_asset_table(path: Path, table: pa.Table, name: str) -> str:
     """One asset's rows of table `name` (canonical schema) as an Arrow IPC file, atomically; returns its sha256.
 
     The file is encoded in memory first, so its hash comes from the bytes written rather than from
     reading the file back."""
     schema = with_metadata(TABLES[name], name)
-    if not table.schema.equals(schema, check_metadata=True):
-        # Same types without the metadata (from_pylist with the plain schema): only the metadata changes.
-        table = table.replace_schema_metadata(schema.metadata) if table.schema.equals(schema) else table.cast(schema)
+    table = conform(table, schema)
     sink = pa.BufferOutputStream()
     with pa.ipc.new_file(sink, schema, options=pa.ipc.IpcWriteOptions(compression="zstd")) as writer:
         writer.write_table(table)
@@ -83,7 +89,7 @@ class _ShardSequence:
         return self.folder / self.table / f"{self.split}-{self.number:05d}.parquet"
 
     def write(self, table: pa.Table) -> None:
-        table = table.cast(self.schema)
+        table = conform(table, self.schema)
         offset = 0
         while offset < table.num_rows:
             if self.writer is None:

@@ -50,7 +50,7 @@ class ModelConfig:
     mlp_ratio: int = 2
     geometric_bias: bool = True
     # Initial sharpness of the skinning prior softmax(-a * distance to bone), in the shards' [-1, 1]
-    # units: on the demo's held-back assets a = 40 scores cos 0.78 against 0.72 for the hard nearest bone.
+    # units: on the 24-asset demo's held-back assets a = 40 scored cos 0.78 against 0.72 for the hard nearest bone.
     skin_distance_scale: float = 40.0
     anchor_joints_on_points: bool = True
 
