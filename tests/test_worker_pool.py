@@ -11,16 +11,25 @@ from __future__ import annotations
 import importlib.util
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
 
 import pytest
 
-from anymate_data.workers.pool import WorkerClosed, WorkerConfig, WorkerPool, WorkerStartError
+from anymate_data.workers.pool import (
+    PRIVATE_DIR_PREFIX,
+    WORKER_PID_FILE,
+    WorkerClosed,
+    WorkerConfig,
+    WorkerPool,
+    WorkerStartError,
+)
 from anymate_data.workers.processes import children_of, read_stat, session_members
 
 SELFTEST_ENV = {"ANYMATE_WORKER_SELFTEST": "1"}
@@ -360,6 +369,37 @@ def test_a_worker_whose_supervisor_is_killed_ends_itself_and_removes_its_folder(
         supervisor.kill()
         supervisor.wait()
         supervisor.stdout.close()
+
+
+@pytest.mark.blender
+@pytest.mark.timeout(120)
+def test_the_folder_of_a_worker_killed_with_its_supervisor_is_removed_by_the_next_worker_start():
+    # As Ray's raylet does at shutdown: the worker is SIGKILLed (no chance to clean up), then its
+    # supervisor. Decoys that must survive the sweep: a folder without a pid file (a worker starting
+    # right now) and one whose recorded pid is alive.
+    supervisor = subprocess.Popen([sys.executable, "-c", ORPHANING_SUPERVISOR, "idle"],
+                                  stdout=subprocess.PIPE, text=True)
+    starting = Path(tempfile.mkdtemp(prefix=PRIVATE_DIR_PREFIX))
+    alive = Path(tempfile.mkdtemp(prefix=PRIVATE_DIR_PREFIX))
+    (alive / WORKER_PID_FILE).write_text(str(os.getpid()))
+    try:
+        pid_text, private_dir = supervisor.stdout.readline().split()
+        os.killpg(int(pid_text), signal.SIGKILL)
+        supervisor.kill()
+        supervisor.wait()
+        assert wait_until(lambda: is_gone(int(pid_text)), 5)
+        assert Path(private_dir, WORKER_PID_FILE).read_text() == pid_text  # left behind
+
+        with WorkerPool(1, selftest_config()) as fresh_pool:
+            assert fresh_pool.run("ping").ok
+            assert not Path(private_dir).exists()
+            assert starting.is_dir() and alive.is_dir()
+    finally:
+        supervisor.kill()
+        supervisor.wait()
+        supervisor.stdout.close()
+        shutil.rmtree(starting, ignore_errors=True)
+        shutil.rmtree(alive, ignore_errors=True)
 
 
 def test_a_worker_that_cannot_start_is_an_error_of_the_pool():

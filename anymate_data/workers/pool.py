@@ -12,6 +12,10 @@ misbehaves therefore costs its own job (status `failed`, reason `timeout`, `memo
 workers lazily, replaces dead ones and recycles each after `recycle_after` jobs. A worker that cannot
 start is the pool's problem, not the asset's: `WorkerStartError` after one retry.
 
+A worker killed outright together with its supervisor leaves its private directory behind (Ray's
+raylet SIGKILLs its workers' children when Ray shuts down); the next worker started on the machine
+removes it (`remove_stale_private_dirs`).
+
 Not covered: a process that leaves the worker's session (setsid) escapes the cap and the kill; an
 orphan of a killed worker is reaped by init, not by us.
 """
@@ -36,13 +40,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Self
 
-from anymate_data.workers.processes import SessionMemory, kill_session
+from anymate_data.workers.processes import SessionMemory, kill_session, read_stat
 
 WORKER_MODULE = "anymate_data.blender.worker"
 # Names shared with anymate_data/blender/worker.py (not imported from there: only worker processes
 # import anymate_data.blender).
 PRIVATE_DIR_ENV = "ANYMATE_WORKER_DIR"
 PRIVATE_DIR_PREFIX = "anymate-worker-"
+WORKER_PID_FILE = "worker.pid"  # in the private dir: which process the dir belongs to
 STATUSES = ("ok", "dropped", "failed")
 LOG_TAIL_BYTES = 4096
 START_ATTEMPTS = 2
@@ -120,6 +125,41 @@ def worker_env(private_dir: Path, extra_env: Mapping[str, str]) -> dict[str, str
     return env
 
 
+_OWN_PRIVATE_DIRS: set[str] = set()  # the private dirs of this process's workers, until released
+
+
+def remove_stale_private_dirs(parent: str | os.PathLike | None = None) -> int:
+    """Remove the private directories (under ``parent``, default the temp dir) of workers that no
+    longer run; return how many. Only ours: our prefix, our uid, and a recorded worker pid that is not
+    a live process. Kept: a directory without its pid file (its worker is starting right now) and the
+    directories of this process's own workers (a killed one's supervisor may still read its log)."""
+    parent = Path(parent or tempfile.gettempdir())
+    removed = 0
+    try:
+        entries = list(os.scandir(parent))
+    except OSError:
+        return 0
+    for entry in entries:
+        if not entry.name.startswith(PRIVATE_DIR_PREFIX) or entry.path in _OWN_PRIVATE_DIRS:
+            continue
+        try:
+            if not entry.is_dir(follow_symlinks=False) or entry.stat(follow_symlinks=False).st_uid != os.getuid():
+                continue
+            pid = int(Path(entry.path, WORKER_PID_FILE).read_text())
+        except (OSError, ValueError):
+            continue
+        if not _process_runs(pid):
+            shutil.rmtree(entry.path, ignore_errors=True)
+            removed += 1
+    return removed
+
+
+def _process_runs(pid: int) -> bool:
+    """Alive and not a zombie (a dead worker whose new parent has not reaped it yet)."""
+    stat = read_stat(pid)
+    return stat is not None and stat.state != "Z"
+
+
 class BlenderWorker:
     """One worker process. `run` serves one job at a time; `close` may be called from any thread."""
 
@@ -154,7 +194,9 @@ class BlenderWorker:
         with self._lock:
             if self._closing:
                 raise WorkerClosed("worker closed before it started")
+            remove_stale_private_dirs()
             self._private_dir = Path(tempfile.mkdtemp(prefix=PRIVATE_DIR_PREFIX))
+            _OWN_PRIVATE_DIRS.add(str(self._private_dir))
             startup_log = self._private_dir / "startup.log"
             try:
                 with open(startup_log, "wb") as stderr:
@@ -167,8 +209,10 @@ class BlenderWorker:
                     )
             except OSError as exc:
                 shutil.rmtree(self._private_dir, ignore_errors=True)
+                _OWN_PRIVATE_DIRS.discard(str(self._private_dir))
                 raise WorkerStartError(f"cannot run {self.config.python}: {exc}") from exc
             self.pid = self._process.pid
+            (self._private_dir / WORKER_PID_FILE).write_text(str(self.pid))
             self._memory = SessionMemory(self.pid)
         try:
             ping = self._job("ping", {}, startup_log, self.config.startup_timeout_s)
@@ -358,6 +402,7 @@ class BlenderWorker:
                     pass
         if self._private_dir is not None:
             shutil.rmtree(self._private_dir, ignore_errors=True)
+            _OWN_PRIVATE_DIRS.discard(str(self._private_dir))
 
 
 class WorkerPool:
