@@ -128,6 +128,9 @@ def test_collate_pads_joints_and_bones_with_masks(shards):
     # A padded joint is its own head, so gathers by connectivity stay in range.
     assert batch["connectivity"][0, j_small:].tolist() == list(range(j_small, j_large))
     np.testing.assert_array_equal(batch["connectivity"][0, :j_small].numpy(), small["connectivity"])
+    # Bone parents as in the row; a padded bone is a root of its own.
+    np.testing.assert_array_equal(batch["bone_parents"][0, :b_small].numpy(), small["bone_parents"])
+    assert batch["bone_parents"][0, b_small:].tolist() == [-1] * (b_large - b_small)
 
 
 def test_samples_hold_a_subset_of_points_and_their_weights(shards):

@@ -97,6 +97,8 @@ def test_skinning_learns_beyond_its_distance_prior_and_beats_the_nearest_bone(tr
     assert learned["skin_mae"] < untrained["skin_mae"]
     assert learned["skin_ce"] < untrained["skin_ce"]
     nearest = summary["metrics"]["baselines"]["nearest_bone"]
+    # Not precision: on these cylinders the nearest bone is always a GT bone (precision 1.0).
+    assert learned["skin_recall"] > nearest["skin_recall"]
     assert learned["skin_cos"] > nearest["skin_cos"]
     assert learned["skin_mae"] < nearest["skin_mae"]
     assert learned["skin_ce"] < nearest["skin_ce"]
@@ -161,7 +163,43 @@ def test_bad_inputs_are_user_errors(tmp_path, shards):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(UserError, match="not a readable checkpoint"):
         evaluate(tmp_path / "junk.pt", shards)
+    # A checkpoint whose parameters do not fit this model (another version of it).
+    import torch
+
+    train(shards, tmp_path / "run", steps=1, model_config=TINY_MODEL, evaluate_at_end=False, **SHORT_RUN)
+    payload = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
+    del payload["state_dict"]["skinning_head.hop_logits"]
+    torch.save(payload, tmp_path / "older.pt")
+    with pytest.raises(UserError, match="does not fit"):
+        evaluate(tmp_path / "older.pt", shards)
     with pytest.raises(UserError, match="steps"):
         train(shards, tmp_path / "out", steps=0)
     with pytest.raises(UserError, match="holdout"):
         train(shards, tmp_path / "out", steps=1, holdout_fraction=1.0)
+
+
+def test_bone_tree_hops_count_parent_child_edges_and_keep_padding_apart():
+    import torch
+
+    from anymate_data.train.model import bone_tree_hops
+
+    # 0 is the root; 1 and 3 its children; 2 a child of 1; 4 a child of 3; 5 a padded bone.
+    hops = bone_tree_hops(torch.tensor([[-1, 0, 1, 0, 3, -1]]), max_hops=3)[0]
+    assert hops[0].tolist() == [0, 1, 2, 1, 2, 3]
+    assert hops[2].tolist() == [2, 1, 0, 3, 3, 3]  # 2 -> 1 -> 0 -> 3 is three hops: capped
+    assert torch.equal(hops, hops.T)
+    assert hops[5].tolist() == [3, 3, 3, 3, 3, 0]
+
+
+def test_normal_alignment_is_the_cosine_between_normal_and_bone_to_point_direction():
+    import torch
+
+    from anymate_data.train.model import bone_to_point, normal_alignment
+
+    # One bone along x from 0 to 1. Point (0.5, 0.2, 0): its closest bone point is (0.5, 0, 0), offset
+    # (0, 0.2, 0). Point (2, 0, 0) lies past the tail: offset (1, 0, 0).
+    points = torch.tensor([[[0.5, 0.2, 0.0], [0.5, 0.2, 0.0], [2.0, 0.0, 0.0]]])
+    normals = torch.tensor([[[0.0, 1.0, 0.0], [0.0, -0.6, 0.8], [0.6, 0.8, 0.0]]])
+    offsets = bone_to_point(points, torch.tensor([[[0.0, 0.0, 0.0]]]), torch.tensor([[[1.0, 0.0, 0.0]]]))
+    torch.testing.assert_close(offsets[0, :, 0], torch.tensor([[0.0, 0.2, 0.0], [0.0, 0.2, 0.0], [1.0, 0.0, 0.0]]))
+    torch.testing.assert_close(normal_alignment(offsets, normals)[0, :, 0], torch.tensor([1.0, -0.6, 0.6]))

@@ -31,7 +31,8 @@ from anymate_data.train.sources import RowFilter, ShardFile, row_groups, sample_
 
 #: The columns the model reads (the rest of a row is provenance and counts).
 MODEL_COLUMNS = ["sample_id", "asset_id", "split", "small", "num_points", "points", "normals", "joints",
-                 "connectivity", "bone_heads", "bone_tails", "weight_indptr", "weight_bones", "weight_values"]
+                 "connectivity", "bone_heads", "bone_tails", "bone_parents", "weight_indptr", "weight_bones",
+                 "weight_values"]
 
 
 def stable_hash(text: str) -> int:
@@ -88,13 +89,14 @@ def decode_samples(table: pa.Table, num_points: int, seed: int, epoch: int) -> I
     with replacement only when the sample has fewer).
 
     A sample: sample_id, asset_id (str); points, normals (n, 3) float32; joints (J, 3) float32;
-    connectivity (J,) int64; bone_heads, bone_tails (B, 3) float32; weights (n, B) float32. Every
+    connectivity (J,) int64; bone_heads, bone_tails (B, 3) float32; bone_parents (B,) int64 (-1 for a
+    root); weights (n, B) float32. Every
     array is a copy, so a buffered sample keeps no Arrow buffer alive.
     """
     sample_ids = table.column("sample_id").to_pylist()
     asset_ids = table.column("asset_id").to_pylist()
     flat = {name: _flat(table, name) for name in
-            ("points", "normals", "joints", "connectivity", "bone_heads", "bone_tails",
+            ("points", "normals", "joints", "connectivity", "bone_heads", "bone_tails", "bone_parents",
              "weight_indptr", "weight_bones", "weight_values")}
 
     def row(name: str, r: int) -> np.ndarray:
@@ -116,6 +118,7 @@ def decode_samples(table: pa.Table, num_points: int, seed: int, epoch: int) -> I
             "connectivity": row("connectivity", r).astype(np.int64),
             "bone_heads": heads.astype(np.float32),
             "bone_tails": row("bone_tails", r).reshape(-1, 3).astype(np.float32),
+            "bone_parents": row("bone_parents", r).astype(np.int64),
             "weights": dense_weights(row("weight_indptr", r), row("weight_bones", r), row("weight_values", r),
                                      chosen, len(heads)),
         }
@@ -194,7 +197,8 @@ def collate_samples(samples: list[dict]) -> dict:
 
     Returns sample_id, asset_id (lists of str) and tensors: points, normals (S, n, 3); joints (S, J, 3);
     joint_mask (S, J) bool; connectivity (S, J) int64 (a padded joint points to itself); bone_heads,
-    bone_tails (S, B, 3); bone_mask (S, B) bool; weights (S, n, B) (zero on padded bones).
+    bone_tails (S, B, 3); bone_mask (S, B) bool; bone_parents (S, B) int64 (-1 for a root and a padded
+    bone); weights (S, n, B) (zero on padded bones).
     """
     count = len(samples)
     max_joints = max(len(s["joints"]) for s in samples)
@@ -209,11 +213,13 @@ def collate_samples(samples: list[dict]) -> dict:
     heads = np.zeros((count, max_bones, 3), np.float32)
     tails = np.zeros((count, max_bones, 3), np.float32)
     bone_mask = np.zeros((count, max_bones), bool)
+    bone_parents = np.full((count, max_bones), -1, np.int64)
     weights = np.zeros((count, num_points, max_bones), np.float32)
     for i, s in enumerate(samples):
         j, b = len(s["joints"]), len(s["bone_heads"])
         joints[i, :j], joint_mask[i, :j], connectivity[i, :j] = s["joints"], True, s["connectivity"]
         heads[i, :b], tails[i, :b], bone_mask[i, :b] = s["bone_heads"], s["bone_tails"], True
+        bone_parents[i, :b] = s["bone_parents"]
         weights[i, :, :b] = s["weights"]
     return {
         "sample_id": [s["sample_id"] for s in samples],
@@ -226,6 +232,7 @@ def collate_samples(samples: list[dict]) -> dict:
         "bone_heads": torch.from_numpy(heads),
         "bone_tails": torch.from_numpy(tails),
         "bone_mask": torch.from_numpy(bone_mask),
+        "bone_parents": torch.from_numpy(bone_parents),
         "weights": torch.from_numpy(weights),
     }
 

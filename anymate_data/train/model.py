@@ -23,6 +23,13 @@ With ``geometric_bias`` (default) the connectivity and skinning logits also get 
 together, so a short run is not spent rediscovering it. For connectivity ``a`` starts at 0. For
 skinning the run starts *from* the prior: ``a`` starts at ``skin_distance_scale`` (a soft nearest
 bone) and the learned point-bone term starts at zero, then learns what distance alone gets wrong.
+The skinning prior also gets ``+c * alignment`` (`normal_alignment`, learnable ``c`` from
+``skin_normal_scale``): where limbs meet or parts overlap, the nearest bone is often another part's,
+but a point's normal faces away from the bone that its skin wraps. And it gets a learned logit per
+hop in the bone tree from the point's owner bone (`bone_tree_hops`): skin blends between a bone and
+its neighbours in the hierarchy, and a bone of another limb that happens to be near gets little.
+On the 48-asset demo's held-back assets (300 steps, seed 0) skin precision was 0.826 with the distance
+prior alone, 0.831 with the alignment, and 0.887 with both terms (the nearest bone: 0.815).
 """
 
 from __future__ import annotations
@@ -52,6 +59,17 @@ class ModelConfig:
     # Initial sharpness of the skinning prior softmax(-a * distance to bone), in the shards' [-1, 1]
     # units: on the 24-asset demo's held-back assets a = 40 scored cos 0.78 against 0.72 for the hard nearest bone.
     skin_distance_scale: float = 40.0
+    # The skinning prior's other terms start where the prior alone (no network) fits the 48-asset demo's
+    # training assets best (cosine + L1 loss, 300 Adam steps on those two and the distance scale):
+    # alignment weight 0.55, hop logits 0.04, -5.4, -6.8 (the last two still falling).
+    # Weight of the normal alignment term (see `normal_alignment`), in logits.
+    skin_normal_scale: float = 0.5
+    # Hierarchy term: logits for the bones 1, 2, 3 or more hops in the bone tree from the point's owner
+    # (the owner's is 0; an empty tuple turns the term off). The owner is the bone that minimizes
+    # distance - skin_owner_alignment * alignment: on the demo's training assets it is a GT bone for
+    # 0.909 of the points, the nearest bone for 0.834 (0.903 with 0.3, 0.908 with 1.0).
+    skin_hop_logits: tuple[float, ...] = (0.0, -5.0, -7.0)
+    skin_owner_alignment: float = 0.5
     anchor_joints_on_points: bool = True
 
 
@@ -171,13 +189,39 @@ class ConnectivityHead(nn.Module):
         return logits
 
 
-def point_segment_distance(points: torch.Tensor, heads: torch.Tensor, tails: torch.Tensor) -> torch.Tensor:
-    """(S, N, B) distance from points (S, N, 3) to bone segments heads, tails (S, B, 3)."""
+def bone_to_point(points: torch.Tensor, heads: torch.Tensor, tails: torch.Tensor) -> torch.Tensor:
+    """(S, N, B, 3) vectors from each bone segment's closest point to each point; points (S, N, 3),
+    bone segments heads, tails (S, B, 3)."""
     axis = tails - heads  # (S, B, 3)
     length2 = (axis * axis).sum(-1).clamp_min(1e-12)  # (S, B)
     offset = points[:, :, None, :] - heads[:, None, :, :]  # (S, N, B, 3)
     along = ((offset * axis[:, None]).sum(-1) / length2[:, None]).clamp(0.0, 1.0)
-    return (offset - along[..., None] * axis[:, None]).norm(dim=-1)
+    return offset - along[..., None] * axis[:, None]
+
+
+def bone_tree_hops(parents: torch.Tensor, max_hops: int) -> torch.Tensor:
+    """(S, B, B) distance between bones in the bone tree (an edge joins a bone and its parent), capped
+    at ``max_hops``; parents (S, B), -1 for a root (and for a padded bone, which stays apart)."""
+    count, bones = parents.shape
+    adjacency = torch.zeros(count, bones, bones, device=parents.device)
+    sample, child = (parents >= 0).nonzero(as_tuple=True)
+    adjacency[sample, child, parents[sample, child]] = 1.0
+    adjacency = adjacency + adjacency.transpose(1, 2)
+    reached = torch.eye(bones, device=parents.device).expand(count, -1, -1) > 0
+    hops = torch.full((count, bones, bones), max_hops, dtype=torch.long, device=parents.device)
+    hops[reached] = 0
+    for hop in range(1, max_hops):
+        grown = reached | (reached.float() @ adjacency > 0)
+        hops[grown & ~reached] = hop
+        reached = grown
+    return hops
+
+
+def normal_alignment(offsets: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+    """(S, N, B) cosine between each point's normal (S, N, 3) and the direction from the bone to the
+    point (`bone_to_point` offsets). Skin faces away from the bone it wraps (near +1), while a nearby
+    bone of another limb or an overlapping part lies on the point's outer side or off to one side."""
+    return (offsets * normals[:, :, None, :]).sum(-1) / offsets.norm(dim=-1).clamp_min(1e-9)
 
 
 class SkinningHead(nn.Module):
@@ -200,8 +244,14 @@ class SkinningHead(nn.Module):
             nn.init.zeros_(self.point_project.weight)
             nn.init.zeros_(self.point_project.bias)
             self.log_distance_scale = nn.Parameter(torch.tensor(math.log(config.skin_distance_scale)))
+            self.log_normal_scale = nn.Parameter(torch.tensor(math.log(config.skin_normal_scale)))
+        self.max_hops = len(config.skin_hop_logits) if config.geometric_bias else 0
+        self.owner_alignment = config.skin_owner_alignment
+        if self.max_hops:
+            self.hop_logits = nn.Parameter(torch.tensor(config.skin_hop_logits, dtype=torch.float32))
 
-    def forward(self, latent, point_features, points, bone_heads, bone_tails, bone_mask) -> torch.Tensor:
+    def forward(self, latent, point_features, points, normals, bone_heads, bone_tails, bone_mask,
+                bone_parents) -> torch.Tensor:
         """-> weights (S, N, B), each row a softmax over the real bones (zero on padded ones)."""
         point_tokens = self.point_attend(point_features, latent)
         bone_input = torch.cat([fourier_features(bone_heads, self.bands),
@@ -211,10 +261,21 @@ class SkinningHead(nn.Module):
             bone_tokens = layer(bone_tokens, context_mask=bone_mask)
         logits = self.point_project(point_tokens) @ bone_tokens.transpose(1, 2) / math.sqrt(point_tokens.shape[-1])
         if self.log_distance_scale is not None:
-            distance = point_segment_distance(points, bone_heads, bone_tails)
-            logits = logits - self.log_distance_scale.exp() * distance
+            offsets = bone_to_point(points, bone_heads, bone_tails)
+            distance, alignment = offsets.norm(dim=-1), normal_alignment(offsets, normals)
+            logits = logits - self.log_distance_scale.exp() * distance + self.log_normal_scale.exp() * alignment
+            if self.max_hops:
+                owner_score = (distance - self.owner_alignment * alignment).masked_fill(~bone_mask[:, None, :], math.inf)
+                owner = owner_score.argmin(dim=-1)  # (S, N)
+                hops = bone_tree_hops(bone_parents, self.max_hops)  # (S, B, B)
+                point_hops = hops.gather(1, owner[..., None].expand(-1, -1, hops.shape[-1]))  # (S, N, B)
+                hop_logits = torch.cat([self.hop_logits.new_zeros(1), self.hop_logits])
+                logits = logits + hop_logits[point_hops]
         logits = logits.masked_fill(~bone_mask[:, None, :], float("-inf"))
         return logits.softmax(dim=-1)
+
+
+PRIOR_PARAMETERS = frozenset({"distance_scale", "log_distance_scale", "log_normal_scale", "hop_logits"})
 
 
 class RiggingModel(nn.Module):
@@ -236,9 +297,15 @@ class RiggingModel(nn.Module):
         return {
             "raw_joints": self.joint_head(latent, point_features, batch["points"]),
             "connectivity_logits": self.connectivity_head(latent, batch["joints"], batch["joint_mask"]),
-            "weights": self.skinning_head(latent, point_features, batch["points"], batch["bone_heads"],
-                                          batch["bone_tails"], batch["bone_mask"]),
+            "weights": self.skinning_head(latent, point_features, batch["points"], batch["normals"],
+                                          batch["bone_heads"], batch["bone_tails"], batch["bone_mask"],
+                                          batch["bone_parents"]),
         }
+
+    def prior_parameters(self) -> list[nn.Parameter]:
+        """The geometric priors' few parameters (their scales and hop logits), which the trainer lets
+        learn faster than the rest."""
+        return [p for name, p in self.named_parameters() if name.rsplit(".", 1)[-1] in PRIOR_PARAMETERS]
 
     def parameter_count(self) -> int:
         return sum(p.numel() for p in self.parameters())
@@ -311,5 +378,7 @@ def model_config_from_dict(data: dict) -> ModelConfig:
     unknown = sorted(set(data) - known)
     if unknown:
         raise ValueError(f"unknown model settings: {', '.join(unknown)}")
+    if "skin_hop_logits" in data:  # a list once through JSON
+        data = {**data, "skin_hop_logits": tuple(float(x) for x in data["skin_hop_logits"])}
     return ModelConfig(**data)
 

@@ -56,7 +56,7 @@ class TrainConfig:
     batch_size: int = 16  # the paper's
     learning_rate: float = 1e-3  # the paper uses 1e-4 for 200 epochs; short runs need more
     min_learning_rate_ratio: float = 0.1  # cosine decay to this fraction over `steps`
-    scalar_lr_multiplier: float = 30.0  # for the scalar parameters (see `parameter_groups`)
+    scalar_lr_multiplier: float = 30.0  # for the priors' parameters (see `parameter_groups`)
     grad_clip: float = 1.0
     num_points: int = 1024  # a random subset of each sample's points per step (8192 in the shards)
     buffer_size: int = 256  # shuffle buffer, in samples
@@ -121,8 +121,12 @@ def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> tuple[Rig
         raise UserError(f"{path} is not a readable checkpoint: {exc}") from exc
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise UserError(f"{path} is not a checkpoint written by `anymate-data train`")
-    model = RiggingModel(model_config_from_dict(payload["model_config"]))
-    model.load_state_dict(payload["state_dict"])
+    try:
+        model = RiggingModel(model_config_from_dict(payload["model_config"]))
+        model.load_state_dict(payload["state_dict"])
+    except (ValueError, RuntimeError) as exc:  # another version's settings or parameters
+        raise UserError(f"{path} does not fit this version's model ({__version__}); retrain: "
+                        f"{' '.join(str(exc).split())[:300]}") from exc
     return model.to(device).eval(), payload
 
 
@@ -226,14 +230,16 @@ def learning_rate(config: TrainConfig, step: int) -> float:
 
 
 def parameter_groups(model: RiggingModel, config: TrainConfig) -> list[dict]:
-    """Adam's groups: the scalars (the heads' distance-prior scales) learn `scalar_lr_multiplier`
-    times faster. Adam moves a parameter by about its learning rate per step, whatever its gradient,
-    so at 1e-3 a scalar could drift by only ~0.3 in a 300-step run."""
-    scalars = [p for p in model.parameters() if p.ndim == 0]
-    others = [p for p in model.parameters() if p.ndim > 0]
+    """Adam's groups: the geometric priors' parameters (`RiggingModel.prior_parameters`: scales and hop
+    logits) learn `scalar_lr_multiplier` times faster. Adam moves a parameter by about its learning
+    rate per step, whatever its gradient, so at 1e-3 a prior's scale could drift by only ~0.3 in a
+    300-step run."""
+    priors = model.prior_parameters()
+    prior_ids = {id(p) for p in priors}
+    others = [p for p in model.parameters() if id(p) not in prior_ids]
     # The training loop sets each group's lr before every step, from its multiplier.
     return [{"params": others, "lr_multiplier": 1.0},
-            {"params": scalars, "lr_multiplier": config.scalar_lr_multiplier}]
+            {"params": priors, "lr_multiplier": config.scalar_lr_multiplier}]
 
 
 def _optimizer_step(model: RiggingModel, batch: dict, optimizer: torch.optim.Optimizer,
