@@ -225,12 +225,8 @@ def test_keyframe_poses_survive(built):
             assert (moved > 1e-3).all(), (spec.name, name)
 
 
-def test_exports_are_deterministic(tmp_path):
-    """glb: byte-identical. dae: identical but for its <created>/<modified> dates. fbx: the header's
-    creation time differs; the rest of the element tree is identical (within one process: FBX ids come
-    from Python's randomized str hash, so they differ between processes)."""
-    from io_scene_fbx import parse_fbx
-
+def test_exports_are_byte_identical_from_export_to_export(tmp_path):
+    """Within one process (dates fixed, the FBX exporter's id caches emptied before each export)."""
     specs = {}
     for spec in plan_assets(60, seed=SEED + 1):
         small = sum(capsule_counts(r, s)[0] for r, s in zip(spec.mesh.rings, spec.mesh.segments)) < 1500
@@ -243,19 +239,20 @@ def test_exports_are_deterministic(tmp_path):
             bpy.ops.wm.read_factory_settings(use_empty=True)
             result = synth_asset({"spec": spec.to_dict(), "out_dir": str(tmp_path / run)})
             files.append(tmp_path / run / result["files"][0])
-        if fmt == "glb":
-            assert files[0].read_bytes() == files[1].read_bytes()
-        elif fmt == "dae":
-            undated = [re.sub(rb"<(created|modified)>[^<]*</\1>", b"", f.read_bytes()) for f in files]
-            assert undated[0] == undated[1]
-        else:
-            trees = [fbx_tree(parse_fbx.parse(str(f))[0]) for f in files]
-            assert trees[0] == trees[1]
+        assert files[0].read_bytes() == files[1].read_bytes(), fmt
+    dae = (tmp_path / "first" / f"{specs['dae'].name}.dae").read_bytes()
+    assert re.findall(rb"<(?:created|modified)>([^<]*)<", dae) == [b"2025-01-01T00:00:00"] * 2
 
 
-def fbx_tree(element) -> tuple:
-    """An FBX element tree as nested tuples, without the creation time stamps."""
-    if element.id in (b"CreationTimeStamp", b"CreationTime"):
-        return (element.id,)
-    props = tuple(bytes(memoryview(p)) if hasattr(p, "typecode") else p for p in element.props)
-    return (element.id, props, tuple(fbx_tree(child) for child in element.elems))
+def test_a_seed_gives_the_same_files_in_other_processes_and_worker_counts(tmp_path):
+    """The asset ids (sha256 of the files), and so the splits, of a seed do not change between runs:
+    two synth runs in fresh worker processes, with one worker and with two, write the same bytes."""
+    from anymate_data.synth.make import make_assets
+
+    for name, workers in (("one", 1), ("two", 2)):
+        make_assets(tmp_path / name, count=5, seed=SEED, formats=("fbx", "glb", "dae"), plants={},
+                    workers=workers, quiet=True)
+    written = sorted(p.name for p in (tmp_path / "one").iterdir() if p.is_file())
+    assert {Path(n).suffix for n in written} >= {".fbx", ".glb", ".dae"}
+    for name in written:
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes(), name

@@ -24,16 +24,20 @@ the other remarks were seen by hand:
   unweighted; only the active (first) action, sampled over the scene's frame range, imported as
   `rigAction`.
 
-Determinism: the glb of a spec is byte-identical from run to run. The dae differs only in its
-`<created>` / `<modified>` dates. FBX stamps the export time into its header and derives object ids
-from Python's per-process randomized `hash()` of names, so its bytes differ between processes; its
-content (geometry, weights, bones, keys) does not.
+Determinism: a spec's file is byte-identical from run to run and from process to process, so a seed
+gives the same asset ids (sha256 of the file), and with them the same splits. The glb is so as it is.
+The dae's `<created>` / `<modified>` dates are set to `EXPORT_TIME` after export. FBX stamps the clock
+into its header (`_reproducible_fbx` gives it `EXPORT_TIME`), and both its object ids and the order
+of its objects come from Python's `hash()` of names, which is randomized per process: synth's workers
+run with a fixed hash seed (`WorkerConfig.hash_seed`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import datetime
 import os
+import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -68,6 +72,8 @@ def synth_asset(params: dict) -> dict:
     with _atomic_export_path(out_dir / file_name) as tmp:
         try:
             EXPORTERS[spec.format](str(tmp))
+            if spec.format == "dae":
+                _date_collada(tmp)
         except RuntimeError as error:
             raise AssetFailed(f"export_error:{spec.format}", str(error).strip()) from error
     return {
@@ -191,8 +197,45 @@ def build_actions(spec: AssetSpec, armature: bpy.types.Object) -> None:
 # Exporters (options chosen on purpose; see the module docstring for what each keeps)
 
 
+# The date every synthesized file carries (FBX header, Collada <created> / <modified>).
+EXPORT_TIME = datetime.datetime(2025, 1, 1)
+
+
 def export_fbx(path: str) -> None:
     """Binary FBX 7.4 (the only kind Blender writes, and the kind its importer reads)."""
+    with _reproducible_fbx():
+        _export_fbx(path)
+
+
+@contextlib.contextmanager
+def _reproducible_fbx() -> Iterator[None]:
+    """While exporting, the FBX header gets EXPORT_TIME instead of the clock. The exporter's id caches
+    are emptied first, so a file's ids do not depend on what this worker exported before."""
+    from io_scene_fbx import export_fbx_bin, fbx_utils
+
+    header_elements = export_fbx_bin.fbx_header_elements
+
+    def dated_header_elements(root, scene_data, time=None):
+        return header_elements(root, scene_data, EXPORT_TIME)
+
+    fbx_utils._keys_to_uuids.clear()
+    fbx_utils._uuids_to_keys.clear()
+    export_fbx_bin.fbx_header_elements = dated_header_elements
+    try:
+        yield
+    finally:
+        export_fbx_bin.fbx_header_elements = header_elements
+
+
+def _date_collada(path: Path) -> None:
+    """Replace the export time in the Collada file's <created> / <modified> with EXPORT_TIME."""
+    stamp = EXPORT_TIME.strftime("%Y-%m-%dT%H:%M:%S").encode()
+    text = re.sub(rb"<(created|modified)>[^<]*</\1>", lambda m: b"<%s>%s</%s>" % (m[1], stamp, m[1]),
+                  path.read_bytes(), count=2)
+    path.write_bytes(text)
+
+
+def _export_fbx(path: str) -> None:
     bpy.ops.export_scene.fbx(
         filepath=path,
         check_existing=False,

@@ -2,7 +2,8 @@
 
 Started by anymate_data.workers.pool as `python -I -m anymate_data.blender.worker` (isolated mode:
 no PYTHON* variables, no user site, and neither the working directory nor the script's folder on
-sys.path, so a planted `numpy.py` is never imported). Protocol: one JSON object per line.
+sys.path, so a planted `numpy.py` is never imported); synth's workers run with `-s -P` and a fixed
+PYTHONHASHSEED instead (see workers.pool.worker_command). Protocol: one JSON object per line.
 
     request: {"job": "<id>", "kind": "extract" | "synth" | "ping" | ..., "params": {...}, "log": "<path>"}
     reply:   {"job": "<id>", "status": "ok" | "dropped" | "failed", "reason": str | None,

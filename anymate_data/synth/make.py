@@ -49,7 +49,8 @@ def make_assets(out: Path, count: int, seed: int, formats: tuple[str, ...], plan
     logs = out / ".logs"
     logs.mkdir(exist_ok=True)
     if todo:
-        config = WorkerConfig(timeout_s=SYNTH_TIMEOUT_S)
+        # A fixed str hash: the FBX exporter orders and names objects by hash() (blender/synth.py).
+        config = WorkerConfig(timeout_s=SYNTH_TIMEOUT_S, hash_seed=0)
         with WorkerPool(min(workers, len(todo)), config) as pool, \
                 ThreadPoolExecutor(max_workers=min(workers, len(todo))) as threads, \
                 tqdm(total=len(todo), desc="synth", unit="asset", disable=quiet, leave=False) as bar:

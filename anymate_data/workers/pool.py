@@ -67,6 +67,9 @@ class WorkerConfig:
     startup_timeout_s: float = 60.0  # process start + `import bpy` + the first ping
     python: str = field(default_factory=lambda: sys.executable)  # must have bpy and anymate_data
     extra_env: Mapping[str, str] = field(default_factory=dict)  # added to the worker's minimal env
+    # A fixed seed for Python's str hash, for workers whose output must not depend on the process
+    # (synth: the FBX exporter orders and names objects by hash()). None: randomized, as for assets.
+    hash_seed: int | None = None
     crash_retries: int = 0  # pool only: rerun a job that crashed its worker on a fresh worker
     poll_interval_s: float = 0.05  # memory and liveness checks while a job runs
 
@@ -107,7 +110,16 @@ class _JobLost(Exception):
         self.error = error
 
 
-def worker_env(private_dir: Path, extra_env: Mapping[str, str]) -> dict[str, str]:
+def worker_command(config: WorkerConfig) -> list[str]:
+    """Isolated mode (-I: no PYTHON* variables, no user site, no script folder on the path). -I
+    would also ignore PYTHONHASHSEED, so a fixed hash seed runs with -s -P instead: the same but for
+    reading the environment, which `worker_env` builds from nothing anyway."""
+    if config.hash_seed is None:
+        return [config.python, "-I", "-m", WORKER_MODULE]
+    return [config.python, "-s", "-P", "-m", WORKER_MODULE]
+
+
+def worker_env(private_dir: Path, extra_env: Mapping[str, str], hash_seed: int | None = None) -> dict[str, str]:
     """A minimal environment: nothing of the caller's leaks in (HOME points at the private dir, so no
     user Blender config or startup scripts are read either)."""
     env = {
@@ -122,6 +134,8 @@ def worker_env(private_dir: Path, extra_env: Mapping[str, str]) -> dict[str, str
         PRIVATE_DIR_ENV: str(private_dir),
     }
     env.update(extra_env)
+    if hash_seed is not None:
+        env["PYTHONHASHSEED"] = str(hash_seed)
     return env
 
 
@@ -201,11 +215,11 @@ class BlenderWorker:
             try:
                 with open(startup_log, "wb") as stderr:
                     self._process = subprocess.Popen(
-                        [self.config.python, "-I", "-m", WORKER_MODULE],
+                        worker_command(self.config),
                         cwd=self._private_dir,  # never the caller's folder: it may hold planted modules
                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=stderr,
                         start_new_session=True,  # its own process group and session: killed as a unit
-                        env=worker_env(self._private_dir, self.config.extra_env),
+                        env=worker_env(self._private_dir, self.config.extra_env, self.config.hash_seed),
                     )
             except OSError as exc:
                 shutil.rmtree(self._private_dir, ignore_errors=True)
@@ -218,7 +232,7 @@ class BlenderWorker:
             ping = self._job("ping", {}, startup_log, self.config.startup_timeout_s)
             if not ping.ok:
                 raise WorkerStartError(
-                    f"Blender worker ({self.config.python} -I -m {WORKER_MODULE}) did not start: "
+                    f"Blender worker ({' '.join(worker_command(self.config))}) did not start: "
                     f"{ping.reason}: {ping.error}; its output ends with: {ping.log_tail[-STARTUP_LOG_TAIL_BYTES:]!r}")
         except BaseException:
             self.close()
