@@ -24,8 +24,9 @@ the other remarks were seen by hand:
   unweighted; only the active (first) action, sampled over the scene's frame range, imported as
   `rigAction`.
 
-Determinism: a spec's file is byte-identical from run to run and from process to process, so a seed
-gives the same asset ids (sha256 of the file), and with them the same splits. The glb is so as it is.
+Determinism: a spec's file is byte-identical from run to run and from process to process (with the
+same Blender build: fbx and dae name the exporter's version), so a seed gives the same asset ids
+(sha256 of the file), and with them the same splits. The glb is so as it is.
 The dae's `<created>` / `<modified>` dates are set to `EXPORT_TIME` after export. FBX stamps the clock
 into its header (`_reproducible_fbx` gives it `EXPORT_TIME`), and both its object ids and the order
 of its objects come from Python's `hash()` of names, which is randomized per process: synth's workers
