@@ -47,6 +47,7 @@ from anymate_data.blender.poses import (
     go_to_frame,
     parts_hidden,
     posed,
+    read_frame,
     skinning_matrices,
 )
 from anymate_data.blender.scene import (
@@ -276,14 +277,14 @@ def sample_poses(
     # Meshes need not deform, nor be evaluated at all, while only bone matrices are read.
     with armature_modifiers(scene_rig, enabled=False), parts_hidden(scene_rig):
         for animation in animations:
-            matrices = []
+            frames = []
             with posed(scene_rig, animation):
                 for frame in animation.frames:
                     go_to_frame(scene, frame)
-                    world, representable = skinning_matrices(scene_rig)
-                    all_representable &= representable
-                    matrices.append(to_normalized @ world[kept] @ from_normalized)
-            matrices = np.stack(matrices)
+                    frames.append(read_frame(scene_rig))
+            world, representable = skinning_matrices(scene_rig, frames)
+            all_representable &= representable
+            matrices = to_normalized @ world[:, kept] @ from_normalized
             if np.abs(matrices - np.eye(4)).max() <= STILL_TOLERANCE:
                 continue  # keys nothing that moves a kept bone
             poses.append(matrices)

@@ -170,26 +170,40 @@ def go_to_frame(scene: bpy.types.Scene, frame: float) -> None:
     scene.frame_set(whole, subframe=float(frame - whole))
 
 
-def skinning_matrices(rig: SceneRig) -> tuple[np.ndarray, bool]:
-    """(B, 4, 4) float64 world-space skinning matrices of the merged forest at the current frame.
-
-    Also returns False when an armature's parts move differently at the object level, so that no
-    per-bone matrix can describe them all (the fidelity check will then show it).
-    """
-    matrices = np.empty((rig.n_bones, 4, 4))
-    representable = True
+def read_frame(rig: SceneRig) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """What the skinning matrices need at the current frame, per armature: its object's world matrix
+    (4, 4), its pose bones' `matrix` in the rig's bone order (n, 4, 4) and the object-level motions of
+    its parts (P, 4, 4; see `_part_motions`). Only reads: `skinning_matrices` does the arithmetic for
+    all frames at once."""
+    frame = []
     for armature in rig.armatures:
         world = np.array(armature.obj.matrix_world, dtype=np.float64)
         pose = foreach_matrices(armature.obj.pose.bones, "matrix", len(armature.obj.pose.bones))
-        pose = pose[armature.pose_order]
-        motions = _part_motions(rig, armature, world)
-        motion = motions[0]
-        if any(
-            np.abs(other - motion).max() > MOTION_TOLERANCE * max(1.0, np.abs(motion).max()) for other in motions[1:]
-        ):
+        frame.append((world, pose[armature.pose_order], np.stack(_part_motions(rig, armature, world))))
+    return frame
+
+
+def skinning_matrices(rig: SceneRig, frames: list[list[tuple[np.ndarray, np.ndarray, np.ndarray]]]
+                      ) -> tuple[np.ndarray, bool]:
+    """(F, B, 4, 4) float64 world-space skinning matrices of the merged forest at each of F frames
+    read by `read_frame`.
+
+    Also returns False when at some frame an armature's parts move differently at the object level,
+    so that no per-bone matrix can describe them all (the fidelity check will then show it).
+    """
+    matrices = np.empty((len(frames), rig.n_bones, 4, 4))
+    representable = True
+    for index, armature in enumerate(rig.armatures):
+        world = np.stack([frame[index][0] for frame in frames])  # (F, 4, 4)
+        pose = np.stack([frame[index][1] for frame in frames])  # (F, n, 4, 4)
+        motions = np.stack([frame[index][2] for frame in frames])  # (F, P, 4, 4)
+        motion = motions[:, 0]
+        scale = MOTION_TOLERANCE * np.maximum(1.0, np.abs(motion).max(axis=(1, 2)))  # (F,)
+        if np.any(np.abs(motions[:, 1:] - motion[:, None]).max(axis=(2, 3), initial=0.0) > scale[:, None]):
             representable = False
         block = slice(armature.offset, armature.offset + armature.n_bones)
-        matrices[block] = world @ pose @ armature.matrix_local_inverse @ (affine_inverse(world) @ motion)
+        matrices[:, block] = (world[:, None] @ pose @ armature.matrix_local_inverse
+                              @ (affine_inverse(world) @ motion)[:, None])
     return matrices, representable
 
 
