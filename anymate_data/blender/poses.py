@@ -199,7 +199,7 @@ def skinning_matrices(rig: SceneRig, frames: list[list[tuple[np.ndarray, np.ndar
         motions = np.stack([frame[index][2] for frame in frames])  # (F, P, 4, 4)
         motion = motions[:, 0]
         scale = MOTION_TOLERANCE * np.maximum(1.0, np.abs(motion).max(axis=(1, 2)))  # (F,)
-        if np.any(np.abs(motions[:, 1:] - motion[:, None]).max(axis=(2, 3), initial=0.0) > scale[:, None]):
+        if np.any(np.abs(motions[:, 1:] - motion[:, None]).max(axis=(2, 3)) > scale[:, None]):
             representable = False
         block = slice(armature.offset, armature.offset + armature.n_bones)
         matrices[:, block] = (world[:, None] @ pose @ armature.matrix_local_inverse

@@ -142,17 +142,15 @@ def worker_env(private_dir: Path, extra_env: Mapping[str, str], hash_seed: int |
 _OWN_PRIVATE_DIRS: set[str] = set()  # the private dirs of this process's workers, until released
 
 
-def remove_stale_private_dirs(parent: str | os.PathLike | None = None) -> int:
-    """Remove the private directories (under ``parent``, default the temp dir) of workers that no
-    longer run; return how many. Only ours: our prefix, our uid, and a recorded worker pid that is not
-    a live process. Kept: a directory without its pid file (its worker is starting right now) and the
-    directories of this process's own workers (a killed one's supervisor may still read its log)."""
-    parent = Path(parent or tempfile.gettempdir())
-    removed = 0
+def remove_stale_private_dirs() -> None:
+    """Remove the private directories (in the temp dir) of workers that no longer run. Only ours: our
+    prefix, our uid, and a recorded worker pid that is not a live process. Kept: a directory without
+    its pid file (its worker is starting right now) and the directories of this process's own workers
+    (a killed one's supervisor may still read its log)."""
     try:
-        entries = list(os.scandir(parent))
+        entries = list(os.scandir(tempfile.gettempdir()))
     except OSError:
-        return 0
+        return
     for entry in entries:
         if not entry.name.startswith(PRIVATE_DIR_PREFIX) or entry.path in _OWN_PRIVATE_DIRS:
             continue
@@ -164,8 +162,6 @@ def remove_stale_private_dirs(parent: str | os.PathLike | None = None) -> int:
             continue
         if not _process_runs(pid):
             shutil.rmtree(entry.path, ignore_errors=True)
-            removed += 1
-    return removed
 
 
 def _process_runs(pid: int) -> bool:
@@ -222,8 +218,7 @@ class BlenderWorker:
                         env=worker_env(self._private_dir, self.config.extra_env, self.config.hash_seed),
                     )
             except OSError as exc:
-                shutil.rmtree(self._private_dir, ignore_errors=True)
-                _OWN_PRIVATE_DIRS.discard(str(self._private_dir))
+                self._remove_private_dir()
                 raise WorkerStartError(f"cannot run {self.config.python}: {exc}") from exc
             self.pid = self._process.pid
             (self._private_dir / WORKER_PID_FILE).write_text(str(self.pid))
@@ -415,8 +410,11 @@ class BlenderWorker:
                 except OSError:  # a request still buffered for a dead worker
                     pass
         if self._private_dir is not None:
-            shutil.rmtree(self._private_dir, ignore_errors=True)
-            _OWN_PRIVATE_DIRS.discard(str(self._private_dir))
+            self._remove_private_dir()
+
+    def _remove_private_dir(self) -> None:
+        shutil.rmtree(self._private_dir, ignore_errors=True)
+        _OWN_PRIVATE_DIRS.discard(str(self._private_dir))
 
 
 class WorkerPool:
