@@ -7,10 +7,13 @@ with `[train] steps` a short training run scored against the trivial baselines.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+from collections.abc import Iterator
 from pathlib import Path
 
 from anymate_data.config import Config
+from anymate_data.fetch.options import FetchSection
 from anymate_data.run.engine import StageResult, run_stage
 from anymate_data.run.layout import RunDir
 from anymate_data.status import format_status, run_status
@@ -37,9 +40,7 @@ def run_all(run: RunDir, config: Config, force: bool = False, quiet: bool = Fals
 
     fetch = config.fetch
     if fetch.mirror or fetch.annotations or fetch.id_list:
-        from anymate_data.stages.fetch import run_fetch
-
-        done(run_fetch(run, config, quiet=quiet, downloader_bars=downloader_bars).stage)
+        done(fetch_sources(run, config, quiet=quiet, downloader_bars=downloader_bars).stage)
     synth = config.sources.synth
     if synth.count:
         from anymate_data.synth.make import make_assets
@@ -67,6 +68,28 @@ def run_all(run: RunDir, config: Config, force: bool = False, quiet: bool = Fals
     say(format_status(status))
     say(f"\noutputs: shards {run.shards} (index.json), report {report}, records under {Path(run.root) / 'stages'}")
     return {**summary, "status": status}
+
+
+def fetch_sources(run: RunDir, config: Config, force: bool = False, quiet: bool = False,
+                  downloader_bars: bool = False):
+    """The fetch stage as recipes and the `fetch` command run it: with `[fetch] mirror`, through a
+    local mirror of that folder (the mirror is a test fixture: the product's fetch never imports it)."""
+    from anymate_data.stages.fetch import run_fetch
+
+    return run_fetch(run, config, force=force, quiet=quiet, downloader_bars=downloader_bars, resolve=mirror_options)
+
+
+@contextlib.contextmanager
+def mirror_options(run: RunDir, options: FetchSection) -> Iterator[FetchSection]:
+    """With `mirror` set: build a local mirror of that folder in the run, serve it, point fetch at it."""
+    if not options.mirror:
+        yield options
+        return
+    from anymate_data.testing.mirror import mirror_from_folder
+
+    mirror = mirror_from_folder(Path(options.mirror), run.root / "inputs" / "mirror")
+    with mirror.serve() as server:
+        yield dataclasses.replace(options, **mirror.fetch_options(server))
 
 
 def export_dataset(run: RunDir, config: Config, say=print) -> dict:

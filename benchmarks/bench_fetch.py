@@ -111,7 +111,7 @@ def write_annotations(path: Path, rows: int, seed: int) -> None:
     import numpy as np
     import pyarrow.parquet as pq
 
-    from anymate_data.fetch.mirror import ANNOTATION_SCHEMA
+    from anymate_data.testing.mirror import ANNOTATION_SCHEMA
     from anymate_data.run.atomic import atomic_path
 
     rng = np.random.default_rng(seed)

@@ -11,7 +11,7 @@ from anymate_data.fetch.candidates import (
     read_annotations,
     select_candidates,
 )
-from anymate_data.fetch.mirror import ANNOTATION_SCHEMA, MirrorBuilder
+from anymate_data.testing.mirror import ANNOTATION_SCHEMA, MirrorBuilder
 from anymate_data.fetch.options import FetchSection
 
 C1, C2 = "a" * 40, "b" * 40

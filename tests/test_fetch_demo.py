@@ -8,7 +8,7 @@ from anymate_data.config import Config, RunSection
 from anymate_data.fetch.options import FetchSection
 from anymate_data.run.layout import RunDir
 from anymate_data.run.engine import read_stage_records
-from anymate_data.stages.fetch import run_fetch
+from anymate_data.recipe import fetch_sources
 
 DEMO = Path(__file__).resolve().parents[1] / "manifests" / "demo"
 
@@ -16,7 +16,7 @@ DEMO = Path(__file__).resolve().parents[1] / "manifests" / "demo"
 def test_the_demo_mirror_serves_every_bundled_asset(tmp_path):
     manifest = json.loads((DEMO / "sources.json").read_text())
     run = RunDir(tmp_path / "run")
-    result = run_fetch(run, Config(run=RunSection(workers=1)), FetchSection(mirror=str(DEMO)), quiet=True)
+    result = fetch_sources(run, Config(run=RunSection(workers=1), fetch=FetchSection(mirror=str(DEMO))), quiet=True)
     assert result.stage.counts == {"ok": len(manifest)}
     records = {r.asset_id: r for r in read_stage_records(run, "fetch")}
     for entry in manifest:
@@ -26,7 +26,7 @@ def test_the_demo_mirror_serves_every_bundled_asset(tmp_path):
     gltf = next(r for r in records.values() if r.details["file_type"] == "gltf")
     assert sorted(gltf.details["sidecars"]) == ["mannequin_texture.png", "manny_med_mod.bin"]
     # A second fetch rebuilds the same mirror (same commits) and has nothing to download.
-    again = run_fetch(run, Config(run=RunSection(workers=1)), FetchSection(mirror=str(DEMO)), quiet=True)
+    again = fetch_sources(run, Config(run=RunSection(workers=1), fetch=FetchSection(mirror=str(DEMO))), quiet=True)
     assert again.downloads.to_download == [] and again.stage.tasks_run == 0
 
 
@@ -45,3 +45,15 @@ def test_the_packages_own_progress_bars_show_only_with_verbose(tmp_path):
     assert quiet.stderr == "" and quiet.stdout == ""
     for result in (plain, verbose):
         assert "5 candidates, 5 downloaded by this call" in result.stdout
+
+
+def test_fetch_alone_refuses_a_mirror_it_cannot_build(tmp_path):
+    # The mirror is a test fixture (anymate_data/testing): only the recipe runner and the CLI build it.
+    import pytest
+
+    from anymate_data.errors import UserError
+    from anymate_data.stages.fetch import run_fetch
+
+    with pytest.raises(UserError, match="mirror"):
+        run_fetch(RunDir(tmp_path / "run"), Config(), FetchSection(mirror=str(DEMO)), quiet=True)
+    assert not (tmp_path / "run").exists()

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from anymate_data.config import Config, RunSection
-from anymate_data.fetch.mirror import MirrorBuilder, Symlink, github_identifier, glb_bytes
+from anymate_data.testing.mirror import MirrorBuilder, Symlink, github_identifier, glb_bytes
 from anymate_data.fetch.options import FetchSection
 from anymate_data.run.layout import RunDir
 from anymate_data.run.engine import Upstream, read_stage_records

@@ -7,7 +7,7 @@ import hashlib
 import pytest
 
 from anymate_data.config import Config, RunSection
-from anymate_data.fetch.mirror import SMITHSONIAN_HOST, MirrorBuilder, glb_bytes
+from anymate_data.testing.mirror import SMITHSONIAN_HOST, MirrorBuilder, glb_bytes
 from anymate_data.fetch.options import FetchSection
 from anymate_data.run.layout import RunDir
 from anymate_data.run.engine import read_stage_records

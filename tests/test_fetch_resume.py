@@ -9,7 +9,7 @@ import sys
 import time
 
 from anymate_data.config import Config, RunSection
-from anymate_data.fetch.mirror import SMITHSONIAN_HOST, MirrorBuilder, glb_bytes
+from anymate_data.testing.mirror import SMITHSONIAN_HOST, MirrorBuilder, glb_bytes
 from anymate_data.fetch.options import FetchSection
 from anymate_data.run.layout import RunDir
 from anymate_data.run.records import TIMING_COLUMNS

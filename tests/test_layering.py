@@ -28,7 +28,8 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("anymate_data.stages",),
     # what reads a run: status, report, export, the trainer
     ("anymate_data.status", "anymate_data.listing", "anymate_data.report", "anymate_data.export", "anymate_data.train"),
-    # fixtures for tests and benchmarks: synthetic shards through the real writer (nothing imports them)
+    # fixtures for tests, benchmarks and the demo: synthetic shards through the real writer, the local
+    # Objaverse-XL mirror (only the recipe runner imports them)
     ("anymate_data.testing",),
     # every stage of a recipe in order
     ("anymate_data.recipe",),
@@ -83,7 +84,17 @@ def test_only_code_that_runs_inside_blender_imports_the_blender_package():
     assert not outside, "\n".join(outside)
 
 
+def test_only_the_recipe_runner_and_the_command_line_import_the_testing_package():
+    # The layers say it (testing sits above the stages); this names the product packages outright.
+    importers = {module_name(path) for path in sorted(PACKAGE.rglob("*.py"))
+                 if not module_name(path).startswith("anymate_data.testing")
+                 and any(i.startswith("anymate_data.testing") for i in imports_of(path))}
+    assert importers <= {"anymate_data.recipe"} and not any(m.startswith(("anymate_data.fetch", "anymate_data.stages"))
+                                                           for m in importers), importers
+
+
 def test_the_test_sees_an_upward_import():
     # The checker itself: a stage importing the CLI is found.
     assert layer_of("anymate_data.cli.app") > layer_of("anymate_data.stages.extract")
     assert layer_of("anymate_data.run.atomic") < layer_of("anymate_data.run.engine")
+    assert layer_of("anymate_data.testing.mirror") > layer_of("anymate_data.stages.fetch") > layer_of("anymate_data.fetch")

@@ -44,7 +44,7 @@ def report(output: Output, result: StageResult, json_out: bool) -> None:
 
 def fetch(output: Output, run_path, annotations=None, limit=None, workers=None, executor=None, config=None, force=False,
           json_out=False):
-    from anymate_data.stages.fetch import run_fetch
+    from anymate_data.recipe import fetch_sources
 
     overrides = run_overrides(workers, executor)
     overrides["fetch"] = {
@@ -53,7 +53,7 @@ def fetch(output: Output, run_path, annotations=None, limit=None, workers=None, 
     }
     run, cfg = open_run(run_path, config, overrides, "fetch")
     quiet = output.quiet or json_out
-    result = run_fetch(run, cfg, force=force, quiet=quiet, downloader_bars=output.verbose and not quiet)
+    result = fetch_sources(run, cfg, force=force, quiet=quiet, downloader_bars=output.verbose and not quiet)
     if not json_out:
         output.say(f"fetch: {result.candidates} candidates, {len(result.downloads.to_download)} downloaded by this call")
     report(output, result.stage, json_out)

@@ -9,5 +9,4 @@ web.py         Sketchfab / Smithsonian downloader subclasses: streamed, timed, s
 outcomes.py    the package's callbacks: verified files into RUN/sources, one outcome per candidate
 limits.py      bounded commands and HTTP downloads; what a repository's files may be
 settings.py    how settings reach the package's pool processes; git's environment
-mirror.py      a local mirror (bare git repos, HTTP server, annotations) for tests and the demo
 """

@@ -49,6 +49,6 @@ class FetchSection:
     # None: RUN/stages/fetch/.tmp (same filesystem as the run's sources).
     temp_dir: str | None = None
     retry_reasons: tuple[str, ...] = RETRYABLE_REASONS
-    # A folder of asset files to build a local mirror from and fetch through (the demo): see
-    # anymate_data/fetch/mirror.py. None: fetch from the hosts the options above name.
+    # A folder of asset files to build a local mirror from and fetch through (the demo): the recipe
+    # runner and the CLI build it (anymate_data/testing/mirror.py). None: the hosts named above.
     mirror: str | None = None

@@ -22,7 +22,8 @@ import fcntl
 import hashlib
 import json
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager
 from pathlib import Path
 
 from anymate_data.config import Config
@@ -124,18 +125,25 @@ class FetchResult:
     downloads: DownloadPlan
 
 
+#: Turns the configured options into those fetch uses while it downloads (a context manager, so that
+#: what it starts, a mirror's server, ends with the downloads).
+OptionsResolver = Callable[[RunDir, FetchSection], AbstractContextManager[FetchSection]]
+
+
 def run_fetch(run: RunDir, config: Config, options: FetchSection | None = None, force: bool = False,
-              quiet: bool = False, downloader_bars: bool = False) -> FetchResult:
+              quiet: bool = False, downloader_bars: bool = False,
+              resolve: OptionsResolver | None = None) -> FetchResult:
     """Select candidates, download what is missing, write the records (the `fetch` command).
     ``quiet`` hides our progress bar; the objaverse package's own bars show only with
-    ``downloader_bars``."""
+    ``downloader_bars``. ``resolve`` runs inside the fetch lock: the recipe runner's resolves
+    `[fetch] mirror` (anymate_data/recipe.py), which fetch itself does not know how to build."""
     stage = FetchStage(options)
     options = stage.options_for(config)
-    check_options(options)
+    check_options(options, resolved=resolve is not None)
     run.root.mkdir(parents=True, exist_ok=True)
     with fetch_lock(run):
         prepare_stage(stage, run, config, force)  # before anything is written: --force starts afresh
-        with mirror_options(run, options) as options:
+        with resolve(run, options) if resolve else contextlib.nullcontext(options) as options:
             candidates = update_candidates(run, options)
             plan = download_candidates(run, candidates, options, downloader_bars=downloader_bars)
         result = run_stage(stage, run, config, force=False, quiet=quiet)
@@ -152,7 +160,10 @@ def update_candidates(run: RunDir, options: FetchSection) -> list[dict]:
     return merged.to_pylist()
 
 
-def check_options(options: FetchSection) -> None:
+def check_options(options: FetchSection, resolved: bool = False) -> None:
+    if options.mirror and not resolved:
+        raise UserError("fetch: `[fetch] mirror` is built by the recipe runner and the command line "
+                        "(anymate_data.recipe.fetch_sources), not by run_fetch alone")
     unknown = sorted(set(options.sources) - set(SUPPORTED_SOURCES))
     if unknown:
         raise UserError(f"fetch: unsupported source(s) {', '.join(unknown)}; choose from {', '.join(SUPPORTED_SOURCES)}")
@@ -182,15 +193,3 @@ def fetch_lock(run: RunDir) -> Iterator[None]:
                 time.sleep(0.1)
         yield
 
-
-@contextlib.contextmanager
-def mirror_options(run: RunDir, options: FetchSection) -> Iterator[FetchSection]:
-    """With `mirror` set: build a local mirror of that folder in the run, serve it, point fetch at it."""
-    if not options.mirror:
-        yield options
-        return
-    from anymate_data.fetch.mirror import mirror_from_folder
-
-    mirror = mirror_from_folder(Path(options.mirror), run.root / "inputs" / "mirror")
-    with mirror.serve() as server:
-        yield dataclasses.replace(options, **mirror.fetch_options(server))

@@ -15,7 +15,8 @@ hooks: paths under `/hang/` are accepted and never answered, paths under `/auth/
 repositories through `url.file://MIRROR/git/.insteadOf https://github.com/`, Sketchfab objects come from
 the server's `/sketchfab/`, and Smithsonian URLs are rewritten to its `/smithsonian/`.
 
-`python -m anymate_data.fetch.mirror FOLDER MIRROR [--serve]` builds one from a folder of assets (see
+`[fetch] mirror = FOLDER` has the recipe runner build one in the run (anymate_data/recipe.py).
+`python -m anymate_data.testing.mirror FOLDER MIRROR [--serve]` builds one from a folder of assets (see
 `mirror_from_folder`) and, with --serve, serves it and prints the recipe lines that use it.
 """
 
@@ -332,7 +333,7 @@ def toml_value(value) -> str:
 
 def main(argv: list[str]) -> int:
     if len(argv) < 2:
-        print("usage: python -m anymate_data.fetch.mirror FOLDER MIRROR [--serve]", file=sys.stderr)
+        print("usage: python -m anymate_data.testing.mirror FOLDER MIRROR [--serve]", file=sys.stderr)
         return 2
     mirror = mirror_from_folder(Path(argv[0]), Path(argv[1]))
     print(f"mirror of {len(mirror.rows)} objects in {mirror.root}")
