@@ -43,11 +43,11 @@ def run_all(run: RunDir, config: Config, force: bool = False, quiet: bool = Fals
         done(fetch_sources(run, config, quiet=quiet, downloader_bars=downloader_bars).stage)
     synth = config.sources.synth
     if synth.count:
-        from anymate_data.synth.make import make_assets
+        from anymate_data.stages.synth import make_assets
 
         folder = run.root / "inputs" / "synth"
         summary = make_assets(folder, count=synth.count, seed=synth.seed, formats=tuple(synth.formats),
-                              plants=dict(synth.plants), workers=config.run.workers, quiet=quiet)
+                              plants=dict(synth.plants), config=config, quiet=quiet)
         say(f"synth: {summary['written']} assets in {folder}")
         done(run_stage(IngestStage([str(folder)], synth.source, synth.license), run, config, quiet=quiet))
     for entry in config.sources.ingest:

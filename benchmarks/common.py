@@ -208,7 +208,7 @@ def synth_assets(count: int, seed: int = SYNTH_SEED) -> tuple[list[Path], float]
     anymate_data/synth/plan.py), so the first N assets of a 1,000-asset cache *are* the 100-asset set:
     one folder per seed serves every N, and growing N builds only the new assets.
     """
-    from anymate_data.synth.make import MANIFEST, make_assets
+    from anymate_data.stages.synth import MANIFEST, make_assets
     from anymate_data.synth.spec import FORMATS
 
     folder = CACHE / "synth" / f"seed{seed}"
@@ -221,7 +221,7 @@ def synth_assets(count: int, seed: int = SYNTH_SEED) -> tuple[list[Path], float]
         if have < count:
             say(f"  synth: building assets {have}..{count - 1} of seed {seed} into {folder} (cached afterwards)")
             seconds, summary = timed(make_assets, folder, count=count, seed=seed, formats=FORMATS, plants={},
-                                     workers=2, quiet=True)
+                                     quiet=True)
             if summary["failed"]:
                 raise RuntimeError(f"synth failed for {summary['failed']} assets: "
                                    f"{list(summary['errors'].items())[:3]}")

@@ -247,11 +247,12 @@ def test_exports_are_byte_identical_from_export_to_export(tmp_path):
 def test_a_seed_gives_the_same_files_in_other_processes_and_worker_counts(tmp_path):
     """The asset ids (sha256 of the files), and so the splits, of a seed do not change between runs:
     two synth runs in fresh worker processes, with one worker and with two, write the same bytes."""
-    from anymate_data.synth.make import make_assets
+    from anymate_data.config import Config, RunSection
+    from anymate_data.stages.synth import make_assets
 
     for name, workers in (("one", 1), ("two", 2)):
         make_assets(tmp_path / name, count=5, seed=SEED, formats=("fbx", "glb", "dae"), plants={},
-                    workers=workers, quiet=True)
+                    config=Config(run=RunSection(workers=workers)), quiet=True)
     written = sorted(p.name for p in (tmp_path / "one").iterdir() if p.is_file())
     assert {Path(n).suffix for n in written} >= {".fbx", ".glb", ".dae"}
     for name in written:

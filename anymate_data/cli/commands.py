@@ -208,7 +208,7 @@ def parse_plants(plants: list[str]) -> dict[str, int]:
 
 
 def synth(output: Output, out, count, seed, formats, plants, workers=None, json_out=False):
-    from anymate_data.synth.make import make_assets
+    from anymate_data.stages.synth import make_assets
 
     format_list = [f.strip().lower() for f in formats.split(",") if f.strip()]
     bad = sorted(set(format_list) - {"fbx", "glb", "dae"})
@@ -216,8 +216,8 @@ def synth(output: Output, out, count, seed, formats, plants, workers=None, json_
         raise UserError(f"--formats takes fbx, glb, dae; got {formats!r}")
     if count < 0:
         raise UserError("--count must be >= 0")
-    summary = make_assets(Path(out), count=count, seed=seed, formats=tuple(format_list),
-                          plants=parse_plants(plants), workers=workers or 2, quiet=output.quiet or json_out)
+    summary = make_assets(Path(out), count=count, seed=seed, formats=tuple(format_list), plants=parse_plants(plants),
+                          config=resolve(None, None, run_overrides(workers)), quiet=output.quiet or json_out)
     if json_out:
         emit_json(summary)
     else:

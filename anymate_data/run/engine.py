@@ -44,6 +44,8 @@ PIPELINE: dict[str, tuple[str, ...]] = {
     "shard": ("filter",),
 }
 STAGE_ORDER = tuple(PIPELINE)
+# A stage outside the pipeline runs on a run directory of its own: synth, inside the folder it builds
+# assets into (anymate_data/stages/synth.py), which ingest then registers.
 # The command that runs a stage, where it is not the stage's own name.
 COMMAND_OF_STAGE = {"measure": "filter"}
 

@@ -3,7 +3,8 @@
 `plan_assets` (pure numpy, `plan.py`) decides everything about each asset: the spec (`spec.py`), its
 skeleton (`skeletons.py`), its mesh and weights (`meshes.py`) and what an extractor must find in it
 (`expected.py`). The `synth` handler in `anymate_data/blender/synth.py` builds a spec in a Blender
-worker and exports it as fbx, glb or dae; `make.py` drives those workers.
+worker and exports it as fbx, glb or dae; the `synth` stage (`anymate_data/stages/synth.py`) runs
+those builds on the engine.
 """
 
 from anymate_data.synth.expected import expected, surviving_actions
