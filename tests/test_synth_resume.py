@@ -52,8 +52,7 @@ def test_sigkill_mid_synth_then_rerun_resumes_through_the_engines_markers(tmp_pa
     assert manifest_of(killed) == manifest_of(whole)
     for entry in manifest_of(whole)["assets"]:
         (name,) = entry["files"]
-        if not name.endswith(".fbx"):  # the FBX exporter stamps the time; glb and dae are byte-identical
-            assert (killed / name).read_bytes() == (whole / name).read_bytes(), name
+        assert (killed / name).read_bytes() == (whole / name).read_bytes(), name
     tasks = (killed / ENGINE_DIR).glob("stages/synth/tasks/*")
     assert all((task / "done.json").is_file() for task in tasks)  # the kill may land after a marker, before its journal goes
 

@@ -11,8 +11,9 @@ completion markers, retries after a crash and executors are those of every stage
 
 A rerun or a larger `--count` builds only what is missing. A build that failed is tried again by the
 next call, and so is one whose files are gone: either gets a fresh input hash (a spec is ours to build,
-so its failure is not an asset's final outcome). FBX files are not byte-identical between builds
-(Blender's FBX exporter stamps the time); glb is, and dae up to its dates.
+so its failure is not an asset's final outcome). A seed gives the same bytes in every build: the
+exporters' dates are fixed (blender/synth.py) and so is the workers' str hash, which the FBX exporter's
+object ids and order follow.
 """
 
 from __future__ import annotations
