@@ -130,6 +130,8 @@ def awkward_meshes():
     shifted = v + [0.3, 0.1, 0.0]
     tv, tf = tube(segments=24)
     sheet_v = np.array([[-0.7, -0.5, 0.1], [0.6, -0.4, -0.2], [0.1, 0.7, 0.3]])
+    # At resolution 20 its edges pass through cell centers: the vertical rays from them are degenerate.
+    on_centers = trimesh.creation.box(bounds=[[-0.45, -0.45, -0.3], [0.35, 0.35, 0.5]])
     return {
         "closed": (v, f),
         "inward": (v, f[:, ::-1]),
@@ -141,6 +143,7 @@ def awkward_meshes():
         "tube_without_top": (tv, tf[: 6 * 24]),
         "triangle": (sheet_v, np.array([[0, 1, 2]])),
         "duplicated_faces": (v, np.concatenate([f, f[:40]])),
+        "box_with_edges_on_centers": (np.asarray(on_centers.vertices), np.asarray(on_centers.faces)),
     }
 
 
@@ -206,7 +209,6 @@ def test_triangle_box_overlap_agrees_with_polygon_clipping():
 def test_surface_voxels_find_every_cell_a_triangle_meets():
     rng = np.random.default_rng(2)
     resolution = 10
-    h = 2.0 / resolution
     # small, large, needle-like and partly-outside triangles
     tri = np.concatenate([
         rng.uniform(-1, 1, size=(6, 1, 3)) + rng.normal(scale=0.1, size=(6, 3, 3)),
@@ -214,13 +216,33 @@ def test_surface_voxels_find_every_cell_a_triangle_meets():
         np.stack([a := rng.uniform(-1, 1, size=(4, 3)), -a, -a + 0.01], axis=1),
     ])
     vertices, faces = tri.reshape(-1, 3), np.arange(tri.shape[0] * 3).reshape(-1, 3)
-    got = voxels.surface_voxels(vertices, faces, resolution)
+    np.testing.assert_array_equal(voxels.surface_voxels(vertices, faces, resolution), all_pairs_surface(tri, resolution))
+
+
+def all_pairs_surface(tri, resolution):
+    """Oracle: the overlap test on every (triangle, cell) pair."""
+    h = 2.0 / resolution
     cells = np.argwhere(np.ones((resolution,) * 3, dtype=bool))
     pairs = np.array(list(itertools.product(range(tri.shape[0]), range(cells.shape[0]))))
     hit = voxels._overlaps(tri[pairs[:, 0]], -1 + (cells[pairs[:, 1]] + 0.5) * h, h / 2)
     expected = np.zeros(resolution**3, dtype=bool)
     expected[pairs[hit, 1]] = True
-    np.testing.assert_array_equal(got.reshape(-1), expected)
+    return expected.reshape((resolution,) * 3)
+
+
+def test_surface_voxels_on_geometry_that_lies_on_the_grid():
+    """Corners on grid planes, edges along grid lines, faces in grid planes, triangles finer than a cell
+    and one that touches a cell only at its corner: where rounding would decide, the exact test does."""
+    resolution = 8
+    h = 2.0 / resolution
+    box = trimesh.creation.box(extents=[4 * h, 2 * h, 6 * h])  # faces on grid planes
+    box_tri = np.asarray(box.vertices)[np.asarray(box.faces)] + [0.0, h, -h]
+    fine = np.asarray(trimesh.creation.icosphere(subdivisions=3, radius=0.3).triangles) + [0.1, -0.2, 0.15]
+    touching = np.array([[[2 * h, 2 * h, 2 * h], [3 * h, 2.5 * h, 2.2 * h], [2.5 * h, 3 * h, 2.9 * h]]])
+    in_plane = np.array([[[-h, -3 * h, 0.0], [2 * h, -3 * h, 0.0], [-h, 0.0, 0.0]]])
+    tri = np.concatenate([box_tri, fine[::7], touching, in_plane])
+    vertices, faces = tri.reshape(-1, 3), np.arange(tri.shape[0] * 3).reshape(-1, 3)
+    np.testing.assert_array_equal(voxels.surface_voxels(vertices, faces, resolution), all_pairs_surface(tri, resolution))
 
 
 def test_geometry_outside_the_cube_and_empty_meshes_give_empty_grids():

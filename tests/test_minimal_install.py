@@ -43,3 +43,13 @@ def test_cli_help_works_without_bpy_ray_torch():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
     assert proc.returncode == 0, proc.stderr
     assert "extract" in proc.stdout
+
+
+def test_export_without_torch_names_the_extra(tmp_path):
+    (tmp_path / "run.json").write_text("{}")
+    code = BLOCKER.split("import anymate_data")[0] + (
+        f"from anymate_data.cli.app import main\nsys.exit(main(['export', {str(tmp_path)!r}, '--format', 'anymate', '--out', {str(tmp_path / 'out')!r}]))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
+    assert proc.returncode == 2, proc.stderr
+    assert "pip install 'anymate-data[train]'" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1

@@ -21,10 +21,13 @@ out with a counted reason, never truncated.
 from __future__ import annotations
 
 import dataclasses
+import importlib
+import importlib.util
 import json
 import os
 import sys
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -182,10 +185,8 @@ def export_anymate(run_root: Path, out: Path, split: str = "all", chunk_records:
     workers : processes that build the records (the run's `run.workers` by default); the files are
     the same for any number.
     """
-    try:
-        import torch
-    except ImportError:
-        raise missing_extra("torch", "train") from None
+    if not _installed("torch"):
+        raise missing_extra("torch", "train")
     if split not in SPLITS:
         raise UserError(f"export: --split must be one of {', '.join(SPLITS)}; got {split!r}")
     if chunk_records < 1:
@@ -204,26 +205,29 @@ def export_anymate(run_root: Path, out: Path, split: str = "all", chunk_records:
     written: dict[str, int] = {}
     left_out: Counter = Counter()
     files: list[str] = []
-    for part in ("train", "test") if split == "all" else (split,):
-        jobs = (AssetJob(str(run.root), stored.shard, rows, mesh, part == "test")
-                for rows, mesh in _asset_rows(run, part))
-        records, chunk = [], 0
-        written[part] = 0
-        for results in ordered_map(asset_records, jobs, workers):
-            for record, reason in results:
-                if record is None:
-                    left_out[reason] += 1
-                    continue
-                records.append(as_tensors(torch, record))
-                if part == "train" and len(records) == chunk_records:
-                    files.append(_save(torch, records, out / f"Anymate_train_{chunk}.pt"))
-                    written[part] += len(records)
-                    records, chunk = [], chunk + 1
-        if part == "test":
-            files.append(_save(torch, records, out / "Anymate_test.pt"))
-        elif records or chunk == 0:
-            files.append(_save(torch, records, out / f"Anymate_train_{chunk}.pt"))
-        written[part] += len(records)
+    # torch takes seconds to import: it loads here while the workers build the first records.
+    with ThreadPoolExecutor(max_workers=1) as loader:
+        torch = loader.submit(importlib.import_module, "torch")
+        for part in ("train", "test") if split == "all" else (split,):
+            jobs = (AssetJob(str(run.root), stored.shard, rows, mesh, part == "test")
+                    for rows, mesh in _asset_rows(run, part))
+            records, chunk = [], 0
+            written[part] = 0
+            for results in ordered_map(asset_records, jobs, workers):
+                for record, reason in results:
+                    if record is None:
+                        left_out[reason] += 1
+                        continue
+                    records.append(record)
+                    if part == "train" and len(records) == chunk_records:
+                        files.append(_save(torch.result(), records, out / f"Anymate_train_{chunk}.pt"))
+                        written[part] += len(records)
+                        records, chunk = [], chunk + 1
+            if part == "test":
+                files.append(_save(torch.result(), records, out / "Anymate_test.pt"))
+            elif records or chunk == 0:
+                files.append(_save(torch.result(), records, out / f"Anymate_train_{chunk}.pt"))
+            written[part] += len(records)
     result = ExportResult(str(out), written, dict(left_out), files)
     (out / "export.json").write_text(json.dumps(dataclasses.asdict(result), indent=2, sort_keys=True))
     return result
@@ -306,8 +310,16 @@ class PosedMeshes:
         return (posed - center) * scale
 
 
+def _installed(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        return False
+
+
 def _save(torch, records: list[dict], path: Path) -> str:
+    """`torch.save` of the records (numpy arrays as tensors), written atomically."""
     temporary = path.with_name(f".{path.name}.tmp")
-    torch.save(records, temporary)
+    torch.save([as_tensors(torch, record) for record in records], temporary)
     os.replace(temporary, path)
     return str(path)

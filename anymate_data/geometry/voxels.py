@@ -31,13 +31,12 @@ What this module provides
   ``-1 + 2 i / R``) for a mesh already in the record's frame, with no pooling or dilation.
 * `boundary_edges`, `closed_surface`, `closing_cap`: the mesh's boundary and a cap that closes it.
 
-Surface cells: a cell holding a corner of a triangle meets it. The other candidates of a triangle are
-the cells of its bounding box when that box covers few cells, else the 3x3x3 neighbourhoods of the cells
-holding the points of a barycentric lattice of spacing at most one cell on it (limited to the bounding
-box); candidates not already marked are decided by the separating-axis test (Akenine-Möller 2001: three
-box axes, the triangle normal, nine edge cross products). Interior cells: by regions of
-cells the surface does not touch, over which the winding number of the capped mesh is constant (see
-`solid_voxels`). Everything is numpy, in bounded chunks; no Python loop runs over cells or faces.
+Surface cells: the cells holding a triangle's corners, the points where its edges cross the grid
+planes and the points where the grid lines cross it (see `surface_voxels`); where rounding could decide
+the side of a plane, the separating-axis test (Akenine-Möller 2001: three box axes, the triangle
+normal, nine edge cross products) does. Interior cells: the winding number of the capped mesh, an
+integer, counted along vertical rays and constant on the regions of cells the surface does not touch
+(see `solid_voxels`). Everything is numpy, in bounded chunks; no Python loop runs over cells or faces.
 """
 
 from __future__ import annotations
@@ -53,23 +52,19 @@ from anymate_data.geometry.inside import INSIDE_THRESHOLD, winding_numbers
 OFFICIAL_RESOLUTION = 64
 #: dtype of the official (N, 3) index array (a torch int8 tensor there).
 OFFICIAL_INDEX_DTYPE = np.int8
-#: Lattice samples generated per pass of the surface test (bounds the candidate arrays).
-SURFACE_SAMPLE_CHUNK = 2**17
-#: A triangle whose bounding box covers at most this many cells has those cells as its candidates;
-#: larger ones go through the lattice of samples (fewer candidates than a long thin box has).
-SMALL_TRIANGLE_CELLS = 27
 #: (triangle, cell) pairs per separating-axis pass (bounds the float64 temporaries).
 SURFACE_PAIR_CHUNK = 2**17
 #: Relative slack on the box half-size in the overlap test, so a triangle lying exactly on a cell
 #: boundary plane marks the cells on both sides regardless of float rounding.
 BOX_SLACK = 1e-9
-#: Cells probed per region of cells the (capped) surface does not touch (see `solid_voxels`).
-REGION_PROBES = 2
 #: Up to this many (point, triangle) pairs the exact winding number is cheaper than building the
-#: approximation's tree (a few dozen probes of a mesh of 10^4 to 10^5 faces; measured here).
+#: approximation's tree.
 EXACT_WINDING_PAIRS = 2 * 10**6
-
-_NEIGHBOURS = np.stack(np.meshgrid(*([np.arange(-1, 2)] * 3), indexing="ij"), axis=-1).reshape(-1, 3)
+#: (triangle, grid plane) and (triangle, grid line) pairs per pass (bounds the temporaries).
+CROSSING_PAIR_CHUNK = 2**17
+#: In cell units: a point this close to a grid plane, or a grid line this close to a triangle's edge,
+#: is decided by the exact test (overlap, winding number) rather than by the side rounding puts it on.
+NEAR_GRID = 1e-6
 
 
 def voxel_size(resolution: int, low: float = -1.0, high: float = 1.0) -> float:
@@ -87,30 +82,24 @@ def voxel_centers(resolution: int, low: float = -1.0, high: float = 1.0) -> np.n
     return low + (np.arange(resolution) + 0.5) * h
 
 
+# Reductions over an axis of length 3, written out: numpy's reductions over a short inner axis are
+# several times slower than three elementwise operations.
+def _min3(a: np.ndarray) -> np.ndarray:
+    return np.minimum(np.minimum(a[:, 0], a[:, 1]), a[:, 2])
+
+
+def _max3(a: np.ndarray) -> np.ndarray:
+    return np.maximum(np.maximum(a[:, 0], a[:, 1]), a[:, 2])
+
+
+def _all3(a: np.ndarray) -> np.ndarray:
+    return a[:, 0] & a[:, 1] & a[:, 2]
+
+
 def _triangles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     return vertices[faces]
-
-
-def _lattice_points(tri: np.ndarray, divisions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Points of each triangle's barycentric lattice with ``n`` divisions per edge.
-
-    tri : (F, 3, 3) float64; divisions : (F,) int64 >= 1.
-    Returns (P, 3) float64 points and (P,) int64 row into ``tri``; triangle f gives
-    ``(n + 1)(n + 2) / 2`` points ``v0 + (a / n)(v1 - v0) + (b / n)(v2 - v1)``, 0 <= b <= a <= n.
-    """
-    counts = (divisions + 1) * (divisions + 2) // 2
-    owner = np.repeat(np.arange(tri.shape[0]), counts)
-    local = np.arange(owner.size) - np.repeat(np.cumsum(counts) - counts, counts)
-    a = np.floor((np.sqrt(8.0 * local + 1.0) - 1.0) / 2.0).astype(np.int64)
-    a -= a * (a + 1) // 2 > local  # guard the float square root at exact triangular numbers
-    a += (a + 1) * (a + 2) // 2 <= local
-    b = local - a * (a + 1) // 2
-    n = divisions[owner].astype(np.float64)
-    t = tri[owner]
-    points = t[:, 0] + (a / n)[:, None] * (t[:, 1] - t[:, 0]) + (b / n)[:, None] * (t[:, 2] - t[:, 1])
-    return points, owner
 
 
 def _overlaps(tri: np.ndarray, centers: np.ndarray, half: float) -> np.ndarray:
@@ -125,8 +114,8 @@ def _overlaps(tri: np.ndarray, centers: np.ndarray, half: float) -> np.ndarray:
     edges = (v1 - v0, v2 - v1, v0 - v2)
     normal = np.cross(edges[0], v2 - v0)
     # The triangle's plane first: it rejects most candidates, so the other axes see only the rest.
-    hit = np.abs(np.einsum("ij,ij->i", normal, v0)) <= e * np.abs(normal).sum(axis=1)
-    hit[hit] = np.all((v[hit].min(axis=1) <= e) & (v[hit].max(axis=1) >= -e), axis=1)
+    hit = np.abs(np.einsum("ij,ij->i", normal, v0)) <= e * (np.abs(normal) @ np.ones(3))
+    hit[hit] = _all3((_min3(v[hit]) <= e) & (_max3(v[hit]) >= -e))
     rest = np.flatnonzero(hit)
     v0, v1, v2 = v0[rest], v1[rest], v2[rest]
     keep = np.ones(rest.size, dtype=bool)
@@ -149,6 +138,25 @@ def _overlaps(tri: np.ndarray, centers: np.ndarray, half: float) -> np.ndarray:
     return hit
 
 
+def _chunks(counts: np.ndarray, size: int):
+    """(start, stop) ranges of consecutive items whose ``counts`` add up to about ``size`` each."""
+    bounds = np.searchsorted(np.cumsum(counts), np.arange(1, counts.sum() // size + 1) * size)
+    bounds = np.unique(np.concatenate([[0], bounds, [counts.size]]))
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+
+def _test_pairs(tri: np.ndarray, owner: np.ndarray, linear: np.ndarray, flat: np.ndarray, r: int, low: float,
+                h: float) -> None:
+    """Mark the cells ``linear`` (flat indices) that triangle ``tri[owner]`` meets, skipping marked ones."""
+    todo = ~flat[linear]
+    owner, linear = owner[todo], linear[todo]
+    for p0 in range(0, linear.size, SURFACE_PAIR_CHUNK):
+        o, lin = owner[p0 : p0 + SURFACE_PAIR_CHUNK], linear[p0 : p0 + SURFACE_PAIR_CHUNK]
+        ijk = np.stack([lin // (r * r), lin // r % r, lin % r], axis=1)
+        hit = _overlaps(tri[o], low + (ijk + 0.5) * h, 0.5 * h)
+        flat[lin[hit]] = True
+
+
 def surface_voxels(
     vertices: np.ndarray, faces: np.ndarray, resolution: int = OFFICIAL_RESOLUTION, low: float = -1.0, high: float = 1.0
 ) -> np.ndarray:
@@ -168,6 +176,19 @@ def surface_voxels(
     (R, R, R) bool
         Axis 0 is x, 1 is y, 2 is z; cell (i, j, k) is the closed box
         ``[low + i h, low + (i + 1) h] x ...``; True where some triangle shares a point with it.
+
+    Notes
+    -----
+    A triangle and a box meet exactly when an edge of the triangle meets the box or an edge of the box
+    meets the triangle (both are convex: a triangle cutting through a box without an edge in it holds
+    the corners of the cross-section, which lie on the box's edges). The box edges are pieces of the
+    grid lines. So the cells a triangle meets are those holding one of its points among: its corners,
+    the points where its edges cross the grid planes, and the points where grid lines cross it: each
+    such point is in every closed box around it. A point within `NEAR_GRID` of a grid plane, so that
+    rounding decides which side it lies on, makes the cells across that plane candidates that the
+    separating-axis test decides; so does a point off the cube. Grid lines within `NEAR_GRID` of a
+    triangle's edge are left out: the edge then passes as close to the box's edge, and its own points
+    above make those cells candidates.
     """
     h = voxel_size(resolution, low, high)
     r = resolution
@@ -175,86 +196,186 @@ def surface_voxels(
     tri = _triangles(vertices, faces)
     if tri.shape[0] == 0:
         return grid
-    inside_cube = np.all((tri.max(axis=1) >= low) & (tri.min(axis=1) <= high), axis=1)
-    tri = tri[inside_cube]
+    tri = tri[_all3((_max3(tri) >= low) & (_min3(tri) <= high))]
     flat = grid.reshape(-1)
-    # A cell holding a corner of a triangle certainly meets it; on a mesh finer than the grid these are
-    # nearly all the surface cells, and the overlap test below skips them.
-    corners = tri.reshape(-1, 3)
-    corners = corners[np.all((corners >= low) & (corners <= high), axis=1)]
-    corner_cell = np.minimum(np.floor((corners - low) / h).astype(np.int64), r - 1)
-    flat[(corner_cell[:, 0] * r + corner_cell[:, 1]) * r + corner_cell[:, 2]] = True
-    slack = BOX_SLACK * 0.5 * h
-    cell_lo = np.maximum(np.ceil((tri.min(axis=1) - low - slack) / h).astype(np.int64) - 1, 0)
-    cell_hi = np.minimum(np.floor((tri.max(axis=1) - low + slack) / h).astype(np.int64), r - 1)
-    extent = cell_hi - cell_lo + 1
-    box_cells = np.prod(extent, axis=1)
-    small = box_cells <= SMALL_TRIANGLE_CELLS
-    _test_box_cells(tri[small], cell_lo[small], extent[small], flat, r, low, h)
-    _test_lattice_cells(tri[~small], cell_lo[~small], cell_hi[~small], flat, r, low, h)
+    u = (tri - low) / h  # cell units: cell i spans [i, i + 1] along each axis
+    n = tri.shape[0]
+    found = _SurfacePoints(r)
+    found.add(u.reshape(-1, 3), np.repeat(np.arange(n), 3))
+    # A triangle whose corners' cells span at most two cells meets no other cell that its corners do
+    # not make a candidate: most triangles of a mesh finer than the grid.
+    corner_cells = np.floor(u).astype(np.int64)
+    extent = _max3(corner_cells) - _min3(corner_cells) + 1
+    rows = np.flatnonzero(extent[:, 0] * extent[:, 1] * extent[:, 2] > 2)
+    spread = u[rows]
+    for c in range(3):
+        a, b = spread[:, c], spread[:, (c + 1) % 3]
+        for d in range(3):
+            found.add_edge_crossings(a, b, d, rows)
+    for d in range(3):
+        found.add_line_crossings(spread, d, rows)
+    flat[found.marked()] = True
+    owner, linear = found.candidates()
+    _test_pairs(tri, owner, linear, flat, r, low, h)
     return grid
 
 
-def _test_pairs(tri: np.ndarray, owner: np.ndarray, linear: np.ndarray, flat: np.ndarray, r: int, low: float,
-                h: float) -> None:
-    """Mark the cells ``linear`` (flat indices) that triangle ``tri[owner]`` meets, skipping marked ones."""
-    todo = ~flat[linear]
-    owner, linear = owner[todo], linear[todo]
-    for p0 in range(0, linear.size, SURFACE_PAIR_CHUNK):
-        o, lin = owner[p0 : p0 + SURFACE_PAIR_CHUNK], linear[p0 : p0 + SURFACE_PAIR_CHUNK]
-        ijk = np.stack([lin // (r * r), lin // r % r, lin % r], axis=1)
-        hit = _overlaps(tri[o], low + (ijk + 0.5) * h, 0.5 * h)
-        flat[lin[hit]] = True
+class _SurfacePoints:
+    """Points of triangles in cell units, as the cells whose closed boxes hold them (`marked`) and the
+    (triangle, cell) pairs rounding leaves in doubt (`candidates`)."""
+
+    def __init__(self, resolution: int):
+        self.r = resolution
+        self._marked: list[np.ndarray] = [np.zeros(0, dtype=np.int64)]
+        self._candidates: list[tuple[np.ndarray, np.ndarray]] = [(np.zeros(0, dtype=np.int64),) * 2]
+
+    def add(self, points: np.ndarray, owner: np.ndarray, on_planes: tuple[int, ...] = ()) -> None:
+        """points : (P, 3) float64 of triangles ``owner`` (P,); along the axes ``on_planes`` they lie
+        exactly on the grid plane of their (integer) coordinate."""
+        if points.shape[0] == 0:
+            return
+        base = np.floor(points).astype(np.int64)
+        frac = points - base
+        sure_lo, sure_hi = base.copy(), base.copy()
+        near_lo = base - (frac <= NEAR_GRID)
+        near_hi = base + (frac >= 1.0 - NEAR_GRID)
+        for d in on_planes:
+            sure_lo[:, d] = near_lo[:, d] = base[:, d] - 1
+            sure_hi[:, d] = near_hi[:, d] = base[:, d]
+        inside = (near_lo >= 0) & (near_hi < self.r)
+        # Points whose every cell is sure and inside the cube need no test.
+        sure = _all3((sure_lo == near_lo) & (sure_hi == near_hi) & inside)
+        self._marked.append(self._box_cells(sure_lo[sure], sure_hi[sure])[0])
+        doubt = ~sure
+        linear, row = self._box_cells(np.maximum(near_lo[doubt], 0), np.minimum(near_hi[doubt], self.r - 1))
+        self._candidates.append((owner[doubt][row], linear))
+
+    def _box_cells(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flat indices of the cells of the boxes ``lo..hi`` (P, 3) and the row of each."""
+        extent = np.maximum(hi - lo + 1, 0)
+        count = extent[:, 0] * extent[:, 1] * extent[:, 2]
+        row = np.repeat(np.arange(lo.shape[0]), count)
+        rank = _ranks(count)
+        ey, ez = extent[row, 1], extent[row, 2]
+        first = lo[row]
+        i, j, k = first[:, 0] + rank // (ey * ez), first[:, 1] + rank // ez % ey, first[:, 2] + rank % ez
+        return (i * self.r + j) * self.r + k, row
+
+    def add_edge_crossings(self, a: np.ndarray, b: np.ndarray, d: int, rows: np.ndarray) -> None:
+        """The points where the segments a[f] -> b[f] (F, 3) of triangles ``rows`` (F,) cross the grid
+        planes normal to axis d."""
+        lo, hi = np.minimum(a[:, d], b[:, d]), np.maximum(a[:, d], b[:, d])
+        first = np.maximum(np.ceil(lo), 0).astype(np.int64)
+        last = np.minimum(np.floor(hi), self.r).astype(np.int64)
+        # A segment nearly parallel to the planes has its corners and its crossings of the other planes
+        # within NEAR_GRID of them.
+        count = np.where(hi - lo > NEAR_GRID, np.maximum(last - first + 1, 0), 0)
+        for f0, f1 in _chunks(count, CROSSING_PAIR_CHUNK):
+            owner = np.repeat(np.arange(f0, f1), count[f0:f1])
+            plane = first[owner] + _ranks(count[f0:f1])
+            t = (plane - a[owner, d]) / (b[owner, d] - a[owner, d])
+            points = a[owner] + t[:, None] * (b[owner] - a[owner])
+            points[:, d] = plane
+            self.add(points, rows[owner], (d,))
+
+    def add_line_crossings(self, u: np.ndarray, d: int, rows: np.ndarray) -> None:
+        """The points where the grid lines along axis d cross the triangles u (F, 3, 3), rows ``rows``."""
+        e1, e2 = (d + 1) % 3, (d + 2) % 3
+        for owner, i, j, bary, _, _ in _projected_hits(u[:, :, [e1, e2]], 0.0, (self.r + 1, self.r + 1)):
+            points = np.empty((owner.size, 3))
+            points[:, d] = np.einsum("pc,pc->p", bary, u[owner, :, d])
+            points[:, e1], points[:, e2] = i, j
+            self.add(points, rows[owner], (e1, e2))
+
+    def marked(self) -> np.ndarray:
+        return np.concatenate(self._marked)
+
+    def candidates(self) -> tuple[np.ndarray, np.ndarray]:
+        owner = np.concatenate([o for o, _ in self._candidates])
+        linear = np.concatenate([c for _, c in self._candidates])
+        key = np.unique(owner * np.int64(self.r) ** 3 + linear)
+        return key // self.r**3, key % self.r**3
 
 
-def _test_box_cells(tri: np.ndarray, cell_lo: np.ndarray, extent: np.ndarray, flat: np.ndarray, r: int,
-                    low: float, h: float) -> None:
-    """Triangles whose bounding box covers few cells: every cell of that box is a candidate."""
-    count = np.prod(extent, axis=1)
-    bounds = np.searchsorted(np.cumsum(count), np.arange(1, count.sum() // SURFACE_SAMPLE_CHUNK + 1)
-                             * SURFACE_SAMPLE_CHUNK)
-    bounds = np.unique(np.concatenate([[0], bounds, [tri.shape[0]]]))
-    for f0, f1 in zip(bounds[:-1], bounds[1:]):
-        if f1 <= f0:
-            continue
-        n = count[f0:f1]
-        owner = np.repeat(np.arange(f0, f1), n)
-        local = np.arange(owner.size) - np.repeat(np.cumsum(n) - n, n)
-        ey, ez = extent[owner, 1], extent[owner, 2]
-        cell = cell_lo[owner] + np.stack([local // (ey * ez), local // ez % ey, local % ez], axis=1)
-        _test_pairs(tri, owner, (cell[:, 0] * r + cell[:, 1]) * r + cell[:, 2], flat, r, low, h)
+def _ranks(counts: np.ndarray) -> np.ndarray:
+    """0, 1, ..., counts[0] - 1, 0, 1, ..., counts[1] - 1, ...: each item's rank within its group."""
+    total = np.arange(int(counts.sum()))
+    return total - np.repeat(np.cumsum(counts) - counts, counts)
 
 
-def _test_lattice_cells(tri: np.ndarray, cell_lo: np.ndarray, cell_hi: np.ndarray, flat: np.ndarray, r: int,
-                        low: float, h: float) -> None:
-    """Triangles large against a cell: candidates are the 3x3x3 neighbourhoods of the cells holding the
-    points of a barycentric lattice of spacing <= h on the triangle (no point of the triangle is then
-    farther than h / sqrt(3) from a sample), within the triangle's bounding box."""
-    if tri.shape[0] == 0:
-        return
-    edge = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
-    divisions = np.maximum(1, np.ceil(edge / h)).astype(np.int64)
-    counts = (divisions + 1) * (divisions + 2) // 2
-    # Chunks of whole triangles holding about SURFACE_SAMPLE_CHUNK samples each.
-    bounds = np.searchsorted(np.cumsum(counts), np.arange(1, counts.sum() // SURFACE_SAMPLE_CHUNK + 1)
-                             * SURFACE_SAMPLE_CHUNK)
-    bounds = np.unique(np.concatenate([[0], bounds, [tri.shape[0]]]))
-    for f0, f1 in zip(bounds[:-1], bounds[1:]):
-        if f1 <= f0:
-            continue
-        points, owner = _lattice_points(tri[f0:f1], divisions[f0:f1])
-        owner += f0
-        # The cell of each sample, kept one cell beyond the cube so its neighbours can be inside.
-        cell = np.clip(np.floor((points - low) / h).astype(np.int64), -1, r)
-        key = np.unique(owner * (r + 2) ** 3 + ((cell[:, 0] + 1) * (r + 2) + cell[:, 1] + 1) * (r + 2) + cell[:, 2] + 1)
-        owner = key // (r + 2) ** 3
-        rest = key % (r + 2) ** 3
-        cell = np.stack([rest // (r + 2) ** 2, rest // (r + 2) % (r + 2), rest % (r + 2)], axis=1) - 1
-        cand = (cell[:, None, :] + _NEIGHBOURS[None, :, :]).reshape(-1, 3)
-        cand_owner = np.repeat(owner, _NEIGHBOURS.shape[0])
-        ok = np.all((cand >= cell_lo[cand_owner]) & (cand <= cell_hi[cand_owner]), axis=1)
-        key = np.unique(cand_owner[ok] * r**3 + (cand[ok, 0] * r + cand[ok, 1]) * r + cand[ok, 2])
-        _test_pairs(tri, key // r**3, key % r**3, flat, r, low, h)
+def _projected_hits(uv: np.ndarray, offset: float, size: tuple[int, int]):
+    """The (triangle, lattice point) pairs of a projection where the point lies clearly inside the
+    projected triangle, in chunks.
+
+    uv : (F, 3, 2) float64, the triangles projected on two axes, in cell units. The lattice: the points
+    ``(i + offset, j + offset)``, ``0 <= i < size[0]``, ``0 <= j < size[1]``.
+    Yields ``(owner, i, j, bary, orientation, degenerate)``: (P,) triangle rows and lattice indices,
+    (P, 3) the barycentric weights of the point in its triangle, (P,) +1 where the projected triangle
+    runs counter-clockwise (its normal has a positive third component) and -1 where not; and the
+    lattice indices (i, j) of the pairs whose point lies within `NEAR_GRID` of the triangle's edge, or
+    whose triangle is seen edge-on, where rounding decides.
+    """
+    lo, hi = _min3(uv) - offset, _max3(uv) - offset
+    first = np.maximum(np.ceil(lo - NEAR_GRID), 0).astype(np.int64)
+    last = np.minimum(np.floor(hi + NEAR_GRID).astype(np.int64), np.array(size) - 1)
+    extent = np.maximum(last - first + 1, 0)
+    count = extent[:, 0] * extent[:, 1]
+    for f0, f1 in _chunks(count, CROSSING_PAIR_CHUNK):
+        owner = np.repeat(np.arange(f0, f1), count[f0:f1])
+        rank = _ranks(count[f0:f1])
+        ey = extent[owner, 1]
+        i, j = first[owner, 0] + rank // ey, first[owner, 1] + rank % ey
+        qx, qy = i + offset, j + offset
+        t = uv[owner]
+        # e[:, c]: twice the signed area of the triangle with corner c moved to the point; the three add
+        # up to twice the projected triangle's signed area.
+        e = np.empty((owner.size, 3))
+        near = np.empty((owner.size, 3))
+        for c in range(3):
+            p, q = t[:, (c + 1) % 3], t[:, (c + 2) % 3]
+            dx, dy = q[:, 0] - p[:, 0], q[:, 1] - p[:, 1]
+            e[:, c] = dx * (qy - p[:, 1]) - dy * (qx - p[:, 0])
+            near[:, c] = NEAR_GRID * np.hypot(dx, dy)
+        area = e @ np.ones(3)
+        signed = e * np.where(area >= 0, 1.0, -1.0)[:, None]
+        hit = _all3(signed > near)
+        degenerate = ~hit & _all3(signed >= -near)
+        yield (owner[hit], i[hit], j[hit], e[hit] / area[hit, None], np.sign(area[hit]),
+               (i[degenerate], j[degenerate]))
+
+
+def _crossing_numbers(u: np.ndarray, shape: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Signed crossing counts of a closed surface along the vertical rays from the cell centers of a grid.
+
+    Parameters
+    ----------
+    u : (F, 3, 3) float64
+        The triangles of a surface without boundary, in cell units of the grid (cell (i, j, m) spans
+        ``[i, i + 1] x [j, j + 1] x [m, m + 1]``, its center at ``(i, j, m) + 0.5``).
+    shape : (X, Y, Z)
+
+    Returns
+    -------
+    k : (X, Y, Z) int64
+        For the ray from each cell center towards +z: the triangles it crosses whose normal points up,
+        less those whose normal points down. This is the winding number of the surface at the center,
+        if the center is off the surface and its column is not degenerate.
+    degenerate : (X, Y) bool
+        The columns whose ray passes within `NEAR_GRID` of a triangle's projected edge or corner, or
+        through a triangle seen edge-on: rounding could count that triangle twice or not at all.
+    """
+    nx, ny, nz = shape
+    counts = np.zeros(nx * ny * (nz + 1))
+    degenerate = np.zeros(nx * ny, dtype=bool)
+    for owner, i, j, bary, orientation, (di, dj) in _projected_hits(u[:, :, :2], 0.5, (nx, ny)):
+        degenerate[di * ny + dj] = True
+        z = np.einsum("pc,pc->p", bary, u[owner, :, 2])
+        # Slot s counts for the centers 0 .. s - 1 of the column, those below the crossing.
+        slot = np.clip(np.ceil(z - 0.5), 0, nz).astype(np.int64)
+        counts += np.bincount((i * ny + j) * (nz + 1) + slot, weights=orientation, minlength=counts.size)
+    counts = counts.reshape(nx, ny, nz + 1)
+    k = np.cumsum(counts[:, :, ::-1], axis=2)[:, :, ::-1][:, :, 1:]
+    return np.rint(k).astype(np.int64), degenerate.reshape(nx, ny)
 
 
 def solid_voxels(
@@ -278,7 +399,7 @@ def solid_voxels(
         The cube's extent along every axis; cell i covers ``[low + i h, low + (i + 1) h)``,
         ``h = (high - low) / R``. Geometry outside the cube is ignored.
     exact_winding : bool
-        Evaluate the winding numbers exactly instead of by the tree approximation (slower).
+        Evaluate the winding numbers that are evaluated exactly instead of by the tree approximation.
 
     Returns
     -------
@@ -288,15 +409,16 @@ def solid_voxels(
 
     Notes
     -----
-    Evaluating the winding number at every center costs O(cells * log F) and dominates (about 16 s
-    at 64^3 for an open 10^4-face mesh filling half the cube, measured here). Instead the mesh M is
-    closed with a cap C: one cone per connected piece of its boundary, from the piece's centroid
-    (`closing_cap`). M + C has no boundary, so its winding number is an integer that changes only
-    across M or C, and two face-adjacent cells that neither touches are joined by a segment crossing
-    neither: it is constant on each 6-connected region of such cells. A few probes per region give that integer k, and ``w_M = k - w_C`` at every cell of
-    the region, where C has only as many triangles as M has boundary edges (none for a closed mesh).
-    The cells C passes through, and the cells of any region whose probes disagree (a non-integer
-    value or two different ones), are evaluated directly.
+    Evaluating the winding number at every center costs O(cells * log F) and dominates. Instead the
+    mesh M is closed with a cap C: one cone per connected piece of its boundary, from the piece's
+    centroid (`closing_cap`). M + C has no boundary, so its winding number k is an integer, which a
+    vertical ray from the point gives by counting the triangles it crosses with their orientation
+    (`_crossing_numbers`, one pass over the (triangle, column) pairs for all cells). It changes only
+    across M or C, so it is constant on each 6-connected region of the cells neither touches: a cell
+    whose ray is degenerate takes the count of the others of its region, and a region with none, or
+    whose counts disagree, is evaluated directly. Then ``w_M = k - w_C``; C has only as many triangles
+    as M has boundary edges (none for a closed mesh), and ``|w_C| <= area(C) / (4 pi d^2)`` at distance d
+    from C, so only the cells near C need it. The cells C passes through are evaluated directly.
     """
     grid = surface_voxels(vertices, faces, resolution, low, high)
     tri = _triangles(vertices, faces)
@@ -317,48 +439,46 @@ def solid_voxels(
     barrier = box.copy()
     if cap_faces.shape[0]:
         barrier |= surface_voxels(cap_vertices, cap_faces, resolution, low, high)[window]
-    closed_vertices = np.concatenate([vertices, cap_vertices])
-    closed_faces = np.concatenate([faces, cap_faces + vertices.shape[0]])
 
     def points(cells: np.ndarray) -> np.ndarray:
         return centers[cells + first]
 
-    def winding(cells: np.ndarray, mesh_vertices: np.ndarray, mesh_faces: np.ndarray) -> np.ndarray:
-        cheap = cells.shape[0] * mesh_faces.shape[0] <= EXACT_WINDING_PAIRS
-        return winding_numbers(points(cells), mesh_vertices, mesh_faces, exact=exact_winding or cheap)
-
     def inside_mesh(cells: np.ndarray) -> np.ndarray:
         if cells.shape[0] == 0:
             return np.zeros(0, dtype=bool)
-        return np.abs(winding(cells, vertices, faces)) >= INSIDE_THRESHOLD
+        cheap = cells.shape[0] * faces.shape[0] <= EXACT_WINDING_PAIRS
+        return np.abs(winding_numbers(points(cells), vertices, faces, exact=exact_winding or cheap)) >= INSIDE_THRESHOLD
 
     solid = [np.argwhere(barrier & ~box)]  # cap cells off the surface: evaluated directly
     solid[0] = solid[0][inside_mesh(solid[0])]
     free = ~barrier
     if free.any():
+        cap = _triangles(cap_vertices, cap_faces)
+        h = voxel_size(resolution, low, high)
+        k, degenerate = _crossing_numbers((np.concatenate([tri, cap]) - low) / h - first, box.shape)
         labels, n_regions = ndimage.label(free)  # 6-connectivity
         cells = np.argwhere(free)
         region = labels[free] - 1  # same (C) order as argwhere
-        order = np.argsort(region, kind="stable")
-        size = np.bincount(region, minlength=n_regions)
-        start = np.cumsum(size) - size
-        probes = np.minimum(size, REGION_PROBES)
-        owner = np.repeat(np.arange(n_regions), probes)
-        rank = np.arange(owner.size) - np.repeat(np.cumsum(probes) - probes, probes)
-        probe = order[start[owner] + rank * size[owner] // probes[owner]]
-        w_closed = winding(cells[probe], closed_vertices, closed_faces)
-        k = np.rint(w_closed)
-        good = np.abs(w_closed - k) < INSIDE_THRESHOLD / 2
-        k_region = np.zeros(n_regions)
-        k_region[owner] = k  # any probe's; checked below
-        agree = np.bincount(owner, weights=good & (k == k_region[owner]), minlength=n_regions) == probes
-        settled = agree[region]
-        if cap_faces.shape[0] and settled.any():
-            mine = cells[settled]
-            w = k_region[region[settled]] - winding(mine, cap_vertices, cap_faces)
-            solid.append(mine[np.abs(w) >= INSIDE_THRESHOLD])
-        elif not cap_faces.shape[0]:
-            solid.append(cells[settled & (np.abs(k_region[region]) >= INSIDE_THRESHOLD)])
+        k = k[free]
+        known = ~degenerate[cells[:, 0], cells[:, 1]]
+        k_region = np.zeros(n_regions, dtype=np.int64)
+        k_region[region[known]] = k[known]  # any known cell's; checked next
+        counted = np.bincount(region[known], minlength=n_regions)
+        differ = np.bincount(region[known], weights=k[known] != k_region[region[known]], minlength=n_regions)
+        settled = ((counted > 0) & (differ == 0))[region]
+        k = k_region[region]
+        inside = settled & (np.abs(k) >= 1)
+        if cap.shape[0]:
+            # |w_C| < 1/2 farther than sqrt(area(C) / 2 pi) from C: there k alone decides.
+            area = 0.5 * np.linalg.norm(np.cross(cap[:, 1] - cap[:, 0], cap[:, 2] - cap[:, 0]), axis=1).sum()
+            p = points(cells)
+            gap = np.maximum(cap.reshape(-1, 3).min(axis=0) - p, 0) + np.maximum(p - cap.reshape(-1, 3).max(axis=0), 0)
+            near = settled & (np.einsum("ij,ij->i", gap, gap) * 2 * np.pi <= area * (1 + 1e-6))
+            if near.any():
+                cheap = near.sum() * cap.shape[0] <= EXACT_WINDING_PAIRS
+                w = k[near] - winding_numbers(p[near], cap_vertices, cap_faces, exact=exact_winding or cheap)
+                inside[near] = np.abs(w) >= INSIDE_THRESHOLD
+        solid.append(cells[inside])
         again = cells[~settled]
         solid.append(again[inside_mesh(again)])
     solid = np.concatenate(solid)
@@ -367,9 +487,15 @@ def solid_voxels(
 
 
 def _weld(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(U, 3) distinct vertex positions and the (F, 3) faces re-indexed into them."""
-    unique, weld = np.unique(vertices, axis=0, return_inverse=True)
-    return unique, weld.reshape(-1)[faces]
+    """(U, 3) distinct vertex positions, in lexicographic order, and the (F, 3) faces re-indexed into
+    them (what ``np.unique(axis=0)`` gives, by a sort of three float keys, many times faster)."""
+    order = np.lexsort((vertices[:, 2], vertices[:, 1], vertices[:, 0]))
+    ordered = vertices[order]
+    new = np.ones(ordered.shape[0], dtype=bool)
+    new[1:] = ~_all3(ordered[1:] == ordered[:-1])
+    weld = np.empty(ordered.shape[0], dtype=np.int64)
+    weld[order] = np.cumsum(new) - 1
+    return ordered[new], weld[faces]
 
 
 def boundary_edges(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -402,6 +528,8 @@ def boundary_edges(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
     keep = a != b
     a, b = a[keep], b[keep]
     n = np.int64(welded.shape[0])
+    if np.array_equal(np.sort(a * n + b), np.sort(b * n + a)):
+        return welded, np.zeros((0, 2), dtype=np.int64)  # each edge as often in both directions: closed
     key, inverse = np.unique(np.minimum(a, b) * n + np.maximum(a, b), return_inverse=True)
     net = np.bincount(inverse, weights=np.where(a < b, 1.0, -1.0), minlength=key.size).astype(np.int64)
     lo, hi = key // n, key % n
