@@ -31,11 +31,12 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 
 from anymate_data.errors import UserError, missing_extra
 from anymate_data.geometry.joints import joints_and_connectivity
 from anymate_data.geometry.voxels import lattice_voxels
-from anymate_data.shards.reader import iter_meshes, iter_rows, shard_files
+from anymate_data.shards.reader import shard_files, table_rows
 
 OFFICIAL_POINTS = 8192
 MAX_JOINTS = 96  # the official collate pads joints to 96
@@ -209,11 +210,11 @@ def export_anymate(run_root: Path, out: Path, split: str = "all", chunk_records:
     with ThreadPoolExecutor(max_workers=1) as loader:
         torch = loader.submit(importlib.import_module, "torch")
         for part in ("train", "test") if split == "all" else (split,):
-            jobs = (AssetJob(str(run.root), stored.shard, rows, mesh, part == "test")
-                    for rows, mesh in _asset_rows(run, part))
+            jobs = (GroupJob(str(run.root), stored.shard, samples, group, meshes, part == "test")
+                    for samples, group, meshes in _row_groups(run, part))
             records, chunk = [], 0
             written[part] = 0
-            for results in ordered_map(asset_records, jobs, workers):
+            for results in ordered_map(group_records, jobs, workers):
                 for record, reason in results:
                     if record is None:
                         left_out[reason] += 1
@@ -233,36 +234,47 @@ def export_anymate(run_root: Path, out: Path, split: str = "all", chunk_records:
     return result
 
 
-def _asset_rows(run, part: str):
-    """(sample rows, mesh row) of each asset of a split, in shard order (rows as `iter_rows` gives them)."""
-    meshes = {mesh["asset_id"]: mesh for mesh in iter_meshes(run.shards, part, dense=False)}
-    rows: list[dict] = []
-    for row in iter_rows(shard_files(run.shards, "samples", part)):
-        if rows and row["asset_id"] != rows[0]["asset_id"]:
-            yield rows, meshes[rows[0]["asset_id"]]
-            rows = []
-        rows.append(row)
-    if rows:
-        yield rows, meshes[rows[0]["asset_id"]]
+def _row_groups(run, part: str):
+    """(samples file, row group, {asset id: (meshes file, row group)} of its assets) of each row group of
+    a split's sample shards, in shard order: the workers read the rows themselves."""
+    meshes = {}
+    for path in shard_files(run.shards, "meshes", part):
+        for group, ids in _group_asset_ids(path):
+            meshes.update(dict.fromkeys(ids, (str(path), group)))
+    for path in shard_files(run.shards, "samples", part):
+        for group, ids in _group_asset_ids(path):
+            yield str(path), group, {asset: meshes[asset] for asset in dict.fromkeys(ids)}
+
+
+def _group_asset_ids(path: Path):
+    parquet = pq.ParquetFile(path)
+    for group in range(parquet.num_row_groups):
+        yield group, parquet.read_row_group(group, columns=["asset_id"]).column("asset_id").to_pylist()
 
 
 @dataclasses.dataclass(frozen=True)
-class AssetJob:
-    """The sample rows of one asset, with what building their records needs (sent to a worker)."""
+class GroupJob:
+    """One row group of sample rows, with where its assets' mesh rows are (sent to a worker)."""
 
     run_root: str
     shard: object  # the run's ShardSection: how its samples were drawn and normalized
-    rows: list
-    mesh: dict
+    samples: str
+    group: int
+    meshes: dict  # asset id -> (meshes file, row group)
     with_mesh: bool
 
 
-def asset_records(job: AssetJob) -> list[tuple[dict | None, str | None]]:
-    """`sample_record` of each of an asset's rows, in order."""
+def group_records(job: GroupJob) -> list[tuple[dict | None, str | None]]:
+    """`sample_record` of each row of a row group, in order."""
     from anymate_data.run.layout import RunDir
 
+    meshes = {}
+    for asset, (path, group) in job.meshes.items():
+        rows = table_rows(pq.ParquetFile(path).read_row_group(group))
+        meshes[asset] = next(row for row in rows if row["asset_id"] == asset)
     posing = PosedMeshes(RunDir(Path(job.run_root)), job.shard)
-    return [sample_record(row, job.mesh, posing.mesh_of(row, job.mesh), job.with_mesh) for row in job.rows]
+    return [sample_record(row, meshes[row["asset_id"]], posing.mesh_of(row, meshes[row["asset_id"]]), job.with_mesh)
+            for row in table_rows(pq.ParquetFile(job.samples).read_row_group(job.group))]
 
 
 class PosedMeshes:

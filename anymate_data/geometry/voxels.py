@@ -96,6 +96,10 @@ def _all3(a: np.ndarray) -> np.ndarray:
     return a[:, 0] & a[:, 1] & a[:, 2]
 
 
+def _sum3(a: np.ndarray) -> np.ndarray:
+    return a[:, 0] + a[:, 1] + a[:, 2]
+
+
 def _triangles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
@@ -114,7 +118,7 @@ def _overlaps(tri: np.ndarray, centers: np.ndarray, half: float) -> np.ndarray:
     edges = (v1 - v0, v2 - v1, v0 - v2)
     normal = np.cross(edges[0], v2 - v0)
     # The triangle's plane first: it rejects most candidates, so the other axes see only the rest.
-    hit = np.abs(np.einsum("ij,ij->i", normal, v0)) <= e * (np.abs(normal) @ np.ones(3))
+    hit = np.abs(np.einsum("ij,ij->i", normal, v0)) <= e * (_sum3(np.abs(normal)))
     hit[hit] = _all3((_min3(v[hit]) <= e) & (_max3(v[hit]) >= -e))
     rest = np.flatnonzero(hit)
     v0, v1, v2 = v0[rest], v1[rest], v2[rest]
@@ -193,27 +197,34 @@ def surface_voxels(
     h = voxel_size(resolution, low, high)
     r = resolution
     grid = np.zeros((r,) * 3, dtype=bool)
-    tri = _triangles(vertices, faces)
+    vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    tri = vertices[faces]
+    in_cube = _all3((_max3(tri) >= low) & (_min3(tri) <= high))
+    tri, faces = tri[in_cube], faces[in_cube]
     if tri.shape[0] == 0:
         return grid
-    tri = tri[_all3((_max3(tri) >= low) & (_min3(tri) <= high))]
     flat = grid.reshape(-1)
-    u = (tri - low) / h  # cell units: cell i spans [i, i + 1] along each axis
-    n = tri.shape[0]
+    u = (vertices - low) / h  # cell units: cell i spans [i, i + 1] along each axis
     found = _SurfacePoints(r)
-    found.add(u.reshape(-1, 3), np.repeat(np.arange(n), 3))
-    # A triangle whose corners' cells span at most two cells meets no other cell that its corners do
-    # not make a candidate: most triangles of a mesh finer than the grid.
-    corner_cells = np.floor(u).astype(np.int64)
+    # A point shared by triangles is taken once: the candidates it makes are tested against one of
+    # them, which holds the point too.
+    owner = np.full(vertices.shape[0], -1)
+    owner[faces.reshape(-1)] = np.repeat(np.arange(faces.shape[0]), 3)
+    corners = np.flatnonzero(owner >= 0)
+    found.add(u[corners], owner[corners])
+    # A triangle whose corners' cells span at most two cells meets no cell that its corners do not
+    # make a candidate: most triangles of a mesh finer than the grid.
+    corner_cells = np.floor(u[faces]).astype(np.int64)
     extent = _max3(corner_cells) - _min3(corner_cells) + 1
     rows = np.flatnonzero(extent[:, 0] * extent[:, 1] * extent[:, 2] > 2)
-    spread = u[rows]
-    for c in range(3):
-        a, b = spread[:, c], spread[:, (c + 1) % 3]
-        for d in range(3):
-            found.add_edge_crossings(a, b, d, rows)
+    edges = np.sort(faces[rows][:, [[0, 1], [1, 2], [2, 0]]], axis=2).reshape(-1, 2)
+    _, first = np.unique(edges[:, 0] * np.int64(vertices.shape[0]) + edges[:, 1], return_index=True)
+    edges, edge_owner = edges[first], rows[first // 3]
     for d in range(3):
-        found.add_line_crossings(spread, d, rows)
+        found.add_edge_crossings(u[edges[:, 0]], u[edges[:, 1]], d, edge_owner)
+    for d in range(3):
+        found.add_line_crossings((tri[rows] - low) / h, d, rows)
     flat[found.marked()] = True
     owner, linear = found.candidates()
     _test_pairs(tri, owner, linear, flat, r, low, h)
@@ -336,7 +347,7 @@ def _projected_hits(uv: np.ndarray, offset: float, size: tuple[int, int]):
             dx, dy = q[:, 0] - p[:, 0], q[:, 1] - p[:, 1]
             e[:, c] = dx * (qy - p[:, 1]) - dy * (qx - p[:, 0])
             near[:, c] = NEAR_GRID * np.hypot(dx, dy)
-        area = e @ np.ones(3)
+        area = _sum3(e)
         signed = e * np.where(area >= 0, 1.0, -1.0)[:, None]
         hit = _all3(signed > near)
         degenerate = ~hit & _all3(signed >= -near)
@@ -365,17 +376,16 @@ def _crossing_numbers(u: np.ndarray, shape: tuple[int, int, int]) -> tuple[np.nd
         through a triangle seen edge-on: rounding could count that triangle twice or not at all.
     """
     nx, ny, nz = shape
-    counts = np.zeros(nx * ny * (nz + 1))
+    counts = np.zeros(nx * ny * (nz + 1), dtype=np.int64)
     degenerate = np.zeros(nx * ny, dtype=bool)
     for owner, i, j, bary, orientation, (di, dj) in _projected_hits(u[:, :, :2], 0.5, (nx, ny)):
         degenerate[di * ny + dj] = True
         z = np.einsum("pc,pc->p", bary, u[owner, :, 2])
-        # Slot s counts for the centers 0 .. s - 1 of the column, those below the crossing.
-        slot = np.clip(np.ceil(z - 0.5), 0, nz).astype(np.int64)
-        counts += np.bincount((i * ny + j) * (nz + 1) + slot, weights=orientation, minlength=counts.size)
-    counts = counts.reshape(nx, ny, nz + 1)
-    k = np.cumsum(counts[:, :, ::-1], axis=2)[:, :, ::-1][:, :, 1:]
-    return np.rint(k).astype(np.int64), degenerate.reshape(nx, ny)
+        # Slot s of a column counts for its centers 0 .. s - 1, those below the crossing.
+        slot = (i * ny + j) * (nz + 1) + np.clip(np.ceil(z - 0.5), 0, nz).astype(np.int64)
+        np.add.at(counts, slot, orientation.astype(np.int64))
+    below = np.cumsum(counts.reshape(nx, ny, nz + 1), axis=2)
+    return below[:, :, -1:] - below[:, :, :nz], degenerate.reshape(nx, ny)
 
 
 def solid_voxels(
