@@ -4,7 +4,7 @@ Without a stage, an asset's row is its final outcome: its record in the last sta
 `run.engine.STAGE_ORDER`) that has one, so an asset dropped by filter shows filter's record and an
 asset that failed in extract shows extract's. `file` and `source` are the asset's provenance: the
 fields fetch and ingest record (`file`, `source`; fetch's dropped candidates have only their
-`fileIdentifier`, whose last path part is the file name), or the copy extract relays as `provenance`.
+`fileIdentifier`, whose last path part is the file name), whatever the record's status.
 """
 
 from __future__ import annotations
@@ -12,25 +12,20 @@ from __future__ import annotations
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.dataset as ds
-import pyarrow.json as pj
 
 from anymate_data.run.engine import STAGE_ORDER, complete_record_files
 from anymate_data.run.provenance import registering_stages
 from anymate_data.run.layout import RunDir
-from anymate_data.run.records import RECORD_SCHEMA
+from anymate_data.run.records import BASE_SCHEMA
 
 LISTED = ("asset_id", "file", "source", "stage", "status", "reason", "error")
-# The records that carry provenance: the registering stages' own fields and extract's relay of them
-# (later stages copy extract's; their details are larger and say nothing more about the origin).
-PROVENANCE_STAGES = registering_stages()
-_ORIGIN = pa.struct([("file", pa.string()), ("source", pa.string()), ("fileIdentifier", pa.string())])
-_DETAILS = pa.schema([*_ORIGIN, ("provenance", _ORIGIN)])
+_COLUMNS = ["asset_id", "stage", "status", "reason", "error"]
 
 
 def list_assets(run: RunDir, stage: str | None = None, status: str | None = None,
                 reason: str | None = None) -> list[dict]:
     """Rows of `LISTED`, sorted by file name then id. `reason` matches a reason code or its prefix
-    before `:` (`duplicate_of` matches `duplicate_of:<id>`)."""
+    before `:` (`internal_error` matches `internal_error:KeyError`)."""
     run.require()
     records = _all_records(run)
     if stage is not None:
@@ -44,51 +39,48 @@ def list_assets(run: RunDir, stage: str | None = None, status: str | None = None
     if reason is not None:
         chosen = chosen.filter(pc.or_(pc.equal(chosen["reason"], reason),
                                       pc.starts_with(chosen["reason"], reason + ":")))
-    listed = chosen.select(["asset_id", "stage", "status", "reason", "error"]).join(
-        _origins(records), keys="asset_id", join_type="left outer")
+    listed = chosen.select(_COLUMNS).join(_origins(run), keys="asset_id", join_type="left outer")
     listed = listed.sort_by([("file", "ascending"), ("asset_id", "ascending")])
     return listed.select(list(LISTED)).to_pylist()
 
 
+def _stage_table(run: RunDir, stage: str, columns: dict[str, pc.Expression]) -> pa.Table | None:
+    """`columns` of the stage's records, or None before it has complete records."""
+    files = [str(f) for f in complete_record_files(run, stage)]
+    return ds.dataset(files, format="parquet").to_table(columns=columns) if files else None
+
+
+def _first_rows(table: pa.Table, keys: list[str]) -> pa.Table:
+    """The first row of each group of `keys`, in row order."""
+    table = table.append_column("row", pa.array(range(table.num_rows), pa.int64()))
+    first = table.group_by(keys, use_threads=False).aggregate([("row", "min")])
+    return table.take(first["row_min"]).drop_columns("row")
+
+
 def _all_records(run: RunDir) -> pa.Table:
     """Every stage's records (one per asset and stage: the first task's) with the stage's rank."""
-    columns = ["asset_id", "stage", "status", "reason", "error", "details"]
-    tables = [RECORD_SCHEMA.empty_table().select(columns).append_column("stage_rank", pa.array([], pa.int32()))]
+    tables = [BASE_SCHEMA.empty_table().select(_COLUMNS).append_column("stage_rank", pa.array([], pa.int32()))]
     for rank, stage in enumerate(STAGE_ORDER):
-        files = [str(f) for f in complete_record_files(run, stage)]
-        if files:
-            table = ds.dataset(files, schema=RECORD_SCHEMA, format="parquet").to_table(columns=columns)
+        table = _stage_table(run, stage, {name: ds.field(name) for name in _COLUMNS})
+        if table is not None:
             tables.append(table.append_column("stage_rank", pa.array([rank] * table.num_rows, pa.int32())))
-    records = pa.concat_tables(tables)
-    records = records.append_column("row", pa.array(range(records.num_rows), pa.int64()))
-    first = records.group_by(["asset_id", "stage_rank"], use_threads=False).aggregate([("row", "min")])
-    return records.take(first["row_min"]).drop_columns("row")
+    return _first_rows(pa.concat_tables(tables), ["asset_id", "stage_rank"])
 
 
-def _origins(records: pa.Table) -> pa.Table:
-    """asset_id, file, source: the first provenance any of the asset's records gives, in stage order."""
-    carrying = records.filter(pc.is_in(records["stage"], pa.array(PROVENANCE_STAGES)))
-    carrying = carrying.sort_by([("stage_rank", "ascending")])
-    details = _parse_details(carrying["details"])
-    nested = details.column("provenance")
-    file = pc.coalesce(details["file"], pc.struct_field(nested, "file"),
-                       _last_path_part(details["fileIdentifier"]),
-                       _last_path_part(pc.struct_field(nested, "fileIdentifier")))
-    source = pc.coalesce(details["source"], pc.struct_field(nested, "source"))
-    origins = pa.table({"asset_id": carrying["asset_id"], "file": file, "source": source})
-    # "first" takes the first non-null value of each group in row order, so stage order decides.
-    first = origins.group_by("asset_id", use_threads=False).aggregate([("file", "first"), ("source", "first")])
-    return first.rename_columns(["asset_id", "file", "source"])
-
-
-def _parse_details(column: pa.ChunkedArray) -> pa.Table:
-    """The details JSON of each record (one object per line) as columns of `_DETAILS`."""
-    lines = "\n".join(text or "{}" for text in column.to_pylist()).encode()
-    if not lines:
-        return _DETAILS.empty_table()
-    return pj.read_json(pa.BufferReader(lines),
-                        read_options=pj.ReadOptions(block_size=len(lines) + 1, use_threads=False),
-                        parse_options=pj.ParseOptions(explicit_schema=_DETAILS, unexpected_field_behavior="ignore"))
+def _origins(run: RunDir) -> pa.Table:
+    """asset_id, file, source: the provenance the first registering stage with a record of the asset
+    gives (its `file`, else the last path part of its `fileIdentifier`)."""
+    origin = {"asset_id": ds.field("asset_id"), "file": ds.field("details", "file"),
+              "source": ds.field("details", "source"), "fileIdentifier": ds.field("details", "fileIdentifier")}
+    tables = [pa.table({name: pa.array([], pa.string()) for name in origin})]
+    for stage in registering_stages():
+        table = _stage_table(run, stage, origin)
+        if table is not None:
+            tables.append(table)
+    origins = pa.concat_tables(tables, promote_options="permissive")  # the files' asset_id is not null
+    file = pc.coalesce(origins["file"], _last_path_part(origins["fileIdentifier"]))
+    return _first_rows(pa.table({"asset_id": origins["asset_id"], "file": file, "source": origins["source"]}),
+                       ["asset_id"])
 
 
 def _last_path_part(values: pa.ChunkedArray | pa.Array) -> pa.ChunkedArray | pa.Array:

@@ -3,8 +3,8 @@
 `fidelity` aggregates the LBS check of extract over the assets it checked: each asset contributes its
 maximum error over the checked keyframes (a fraction of its bounding-box diagonal); p50 / p99 / max are
 taken over those per-asset maxima. `poses_left_out_for_shape_keys` counts the keyframe poses extract left
-out because shape keys move the mesh there (warning `shape_key_motion`). Each stage's `warnings` counts
-the assets that carry each warning.
+out because shape keys move the mesh there (warning `shape_key_motion`); `lbs_mismatch` the assets whose
+check failed (filter drops them). Each stage's `warnings` counts the assets that carry each warning.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from anymate_data.run.engine import STAGE_ORDER, read_stage_records
 
 def stage_counts(records) -> dict:
     statuses = Counter(r.status for r in records)
-    warnings = Counter(w for r in records for w in r.details.get("warnings", []) if isinstance(w, str))
+    warnings = Counter(w for r in records for w in (r.details or {}).get("warnings") or [])
     return {
         "ok": statuses.get("ok", 0),
         "dropped": statuses.get("dropped", 0),
@@ -30,32 +30,29 @@ def stage_counts(records) -> dict:
 
 
 def fidelity_summary(extract_records) -> dict:
-    left_out = sum(r.details.get("counts", {}).get("poses_left_out_for_shape_keys", 0) for r in extract_records)
-    errors = [
-        r.details["fidelity"]["max"]
-        for r in extract_records
-        if r.status == "ok" and r.details.get("fidelity", {}).get("checked")
-    ]
+    ok = [r.details for r in extract_records if r.status == "ok"]
+    left_out = sum(d["counts"]["poses_left_out_for_shape_keys"] for d in ok if d["counts"])
+    errors = [d["fidelity"]["max"] for d in ok if d["fidelity"] and d["fidelity"]["checked"]]
+    counted = {"poses_left_out_for_shape_keys": left_out, "lbs_mismatch": sum(d["lbs_mismatch"] for d in ok)}
     if not errors:
-        return {"checked": 0, "lbs_error_p50": None, "lbs_error_p99": None, "lbs_error_max": None,
-                "poses_left_out_for_shape_keys": left_out}
+        return {"checked": 0, "lbs_error_p50": None, "lbs_error_p99": None, "lbs_error_max": None, **counted}
     values = np.asarray(errors, dtype=np.float64)
     return {
         "checked": len(errors),
         "lbs_error_p50": float(np.percentile(values, 50)),
         "lbs_error_p99": float(np.percentile(values, 99)),
         "lbs_error_max": float(values.max()),
-        "poses_left_out_for_shape_keys": left_out,
+        **counted,
     }
 
 
 def split_counts(filter_records) -> dict:
     kept = [r for r in filter_records if r.status == "ok"]
-    splits = Counter(r.details.get("split") for r in kept)
+    splits = Counter(r.details["split"] for r in kept)
     return {
         "train": splits.get("train", 0),
         "test": splits.get("test", 0),
-        "small": sum(1 for r in kept if r.details.get("small")),
+        "small": sum(1 for r in kept if r.details["small"]),
     }
 
 
@@ -88,7 +85,8 @@ def format_status(status: dict) -> str:
     fid = status["fidelity"]
     if fid["checked"]:
         lines.append(f"  fidelity {fid['checked']} animated assets checked: LBS error p50 {fid['lbs_error_p50']:.2e}, "
-                     f"p99 {fid['lbs_error_p99']:.2e}, max {fid['lbs_error_max']:.2e} (of bbox diagonal)")
+                     f"p99 {fid['lbs_error_p99']:.2e}, max {fid['lbs_error_max']:.2e} (of bbox diagonal)"
+                     + (f", {fid['lbs_mismatch']} above the tolerance" if fid["lbs_mismatch"] else ""))
     sp = status["splits"]
     if sp["train"] or sp["test"]:
         lines.append(f"  splits   train {sp['train']}, test {sp['test']}, small {sp['small']}")

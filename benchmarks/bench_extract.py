@@ -55,13 +55,8 @@ def _ours(run, workers: int, config=None) -> dict:
         "counts": result.counts,
         "job_s": sum(r.seconds or 0.0 for r in records),  # supervisor's request-to-reply time per asset
         # Inside the worker, per asset: our import (reset + checks + importer), scene -> rig, LBS check.
-        **{f"own_{key}": sum(_timings(r).get(key, 0.0) for r in records) for key in ("import_s", "extract_s", "fidelity_s")},
+        **{f"own_{key}": sum(r.timings.get(key, 0.0) for r in records) for key in ("import_s", "extract_s", "fidelity_s")},
     }
-
-
-def _timings(record) -> dict:
-    """The worker's per-asset timings (a record column; older records kept them in details)."""
-    return getattr(record, "timings", None) or record.details.get("timings") or {}
 
 
 def _floor_command(files: list[Path], out: Path) -> list[str]:

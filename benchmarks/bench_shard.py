@@ -247,7 +247,7 @@ def run(sizes: Sizes | None = None) -> dict:
             continue
         item = WorkItem(record.asset_id, record.output_hash or "",
                         {"rig": record.output, "split": "train", "small": False,
-                         "provenance": provenance.get(record.asset_id, {})})
+                         "provenance": provenance.get(record.asset_id)})
         assets.append({"run": run, "item": item, "rig": rig, "loop": loop_inputs(rig),
                        "reference": reference_folders(WORK / "shard-reference" / record.asset_id, rig, config),
                        "extract_s": record.seconds or 0.0, "seed": asset_seed(record.asset_id, config.shard.seed)})

@@ -139,7 +139,7 @@ def ingested_sources(run) -> list[Path]:
 def _registered_paths(run) -> set[str]:
     from anymate_data.run.engine import read_stage_records
 
-    return {str(Path(r.details.get("provenance", {}).get("local_path", "")).resolve())
+    return {str(Path(r.details["local_path"] or "").resolve())
             for r in read_stage_records(run, "ingest") if r.status == "ok"}
 
 

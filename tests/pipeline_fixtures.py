@@ -14,6 +14,8 @@ from anymate_data.run.records import Record
 from anymate_data.run.tasks import TaskStore, make_tasks, WorkItem
 from anymate_data.run.atomic import atomic_write_json
 from anymate_data.run.engine import read_stage_records, run_stage  # noqa: F401  (re-exported for tests)
+from anymate_data.stages.extract import ExtractDetails
+from anymate_data.stages.ingest import IngestDetails
 from rigs import chain_rig
 
 
@@ -23,13 +25,15 @@ def asset_id(name: str) -> str:
     return hashlib.sha256(name.encode()).hexdigest()
 
 
-def write_extracted(run: RunDir, rigs: dict[str, object], source: str = "synth", config: Config | None = None) -> dict:
+def write_extracted(run: RunDir, rigs: dict[str, object], source: str = "synth", config: Config | None = None,
+                    lbs_mismatch: tuple[str, ...] = ()) -> dict:
     """Write each rig as extract's output and its ok record, after an ok ingest record that says where the
-    asset came from (provenance is written once, by the registering stage); returns {name: asset id}."""
+    asset came from (provenance is written once, by the registering stage); returns {name: asset id}.
+    The rigs named in `lbs_mismatch` failed extract's fidelity check."""
     config = config or Config()
     ids = {name: asset_id(name) for name in rigs}
     registered = {ids[name]: Record(ids[name], "ingest", "ok", input_hash=ids[name],
-                                    details={"source": source, "license": "CC0-1.0", "file": name})
+                                    details=IngestDetails(source=source, license="CC0-1.0", file=name))
                   for name in rigs}
     records = {}
     for name, rig in rigs.items():
@@ -39,11 +43,11 @@ def write_extracted(run: RunDir, rigs: dict[str, object], source: str = "synth",
 
         records[ids[name]] = Record(ids[name], "extract", "ok", input_hash=ids[name], output=run.relative(out),
                                     output_hash=hashlib.sha256(data).hexdigest(),
-                                    details={"warnings": []})
+                                    details=ExtractDetails(lbs_mismatch=name in lbs_mismatch))
     items = [WorkItem(i, i) for i in records]
-    for stage, written in (("ingest", registered), ("extract", records)):
+    for stage, written, details in (("ingest", registered, IngestDetails), ("extract", records, ExtractDetails)):
         for task in make_tasks(stage, items, config.run.task_buckets):
-            TaskStore(run.task_dir(stage, task.name)).finish(task, [written[i.asset_id] for i in task.items])
+            TaskStore(run.task_dir(stage, task.name)).finish(task, [written[i.asset_id] for i in task.items], details)
     atomic_write_json(run.run_json, {"config": config.to_dict()})
     return ids
 

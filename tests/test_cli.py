@@ -68,7 +68,7 @@ def test_status_json_has_the_product_keys(tmp_path, capsys):
         assert set(status["stages"][stage]) == {"ok", "dropped", "failed", "reasons", "warnings"}
     assert set(status["splits"]) == {"train", "test", "small"}
     assert set(status["fidelity"]) == {"checked", "lbs_error_p50", "lbs_error_p99", "lbs_error_max",
-                                       "poses_left_out_for_shape_keys"}
+                                       "poses_left_out_for_shape_keys", "lbs_mismatch"}
     meta = json.loads((tmp_path / "run" / "run.json").read_text())
     assert meta["versions"]["anymate_data"] and "config" in meta
 

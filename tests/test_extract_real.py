@@ -130,7 +130,7 @@ def test_every_animated_asset_reproduces_blenders_own_deformation(manifest, extr
         assert len(fidelity["frames"]) == min(3, result["counts"]["keyframes"]), entry["file"]
         assert fidelity["p99"] <= P99_LIMIT, (entry["file"], fidelity)
         assert fidelity["max"] <= MAX_LIMIT, (entry["file"], fidelity)
-        assert "lbs_mismatch" not in result["warnings"], entry["file"]
+        assert result["lbs_mismatch"] is False, entry["file"]
 
 
 def test_rig_records_hold_the_invariants_readers_rely_on(extracted):
@@ -277,12 +277,13 @@ def test_expected_counts_far_above_the_mesh_mean_truncation(tmp_path):
     assert caught.value.reason == "mesh_truncated"
 
 
-def test_an_lbs_error_above_the_tolerance_is_a_warning_not_a_failure(tmp_path):
+def test_an_lbs_error_above_the_tolerance_is_flagged_not_a_failure(tmp_path):
     cylinder = REAL_ASSETS / "blenderio_skinned_cylinder" / "03_skinned_cylinder.gltf"
     if not cylinder.exists():
         pytest.skip("../shared/assets/real is not present")
     result = extract(cylinder, tmp_path / "rig.npz", fidelity_tolerance=0.0, fidelity_frames=1)
-    assert "lbs_mismatch" in result["warnings"] and len(result["fidelity"]["frames"]) == 1
+    assert result["lbs_mismatch"] is True and len(result["fidelity"]["frames"]) == 1
+    assert "lbs_mismatch" not in result["warnings"]  # one field, not also a warning
     assert (tmp_path / "rig.npz").exists()
 
 

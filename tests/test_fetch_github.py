@@ -11,7 +11,7 @@ from anymate_data.fetch.mirror import MirrorBuilder, Symlink, github_identifier,
 from anymate_data.fetch.options import FetchSection
 from anymate_data.run.layout import RunDir
 from anymate_data.run.engine import Upstream, read_stage_records
-from anymate_data.run.provenance import provenance_by_asset
+from anymate_data.run.provenance import PROVENANCE_FIELDS, Provenance, provenance_by_asset
 from anymate_data.stages.extract import ExtractStage
 from anymate_data.stages.fetch import run_fetch
 
@@ -103,10 +103,12 @@ def test_found_objects_are_laid_out_like_ingest_with_provenance(fetched):
     assert lamp.details["sidecars"] == ["lamp.bin", "tex/skin color.png"]
     commit = mirror.commits["studio/characters"][-1]
     assert lamp.details["repo"] == "studio/characters" and lamp.details["commit"] == commit
-    assert lamp.details["provenance"] == {
+    provenance = {k: lamp.details[k] for k in PROVENANCE_FIELDS}
+    assert provenance == {
         "source": "github", "fileIdentifier": github_identifier("studio/characters", commit, "props/lamp.gltf"),
         "license": "CC0-1.0", "sha256": sha(GLTF), "repo": "studio/characters", "commit": commit,
-        "path_in_repo": "props/lamp.gltf", "annotations": "annotations.parquet"}
+        "path_in_repo": "props/lamp.gltf", "annotations": "annotations.parquet", "file_type": "gltf",
+        "file": "lamp.gltf", "also_at": [], "local_path": None}
     assert (lamp.details["file_type"], lamp.details["file"], lamp.details["size_bytes"]) == ("gltf", "lamp.gltf", len(GLTF))
     walk = by_path(run)["walk.dae"]  # the pinned, older commit's bytes
     assert run.absolute(walk.output).read_bytes() == b"<dae>v1</dae>"
@@ -114,14 +116,14 @@ def test_found_objects_are_laid_out_like_ingest_with_provenance(fetched):
 
 def test_extract_consumes_fetched_assets_like_ingested_ones(fetched):
     _, _, run, _ = fetched
-    items = {i.asset_id: i for i in ExtractStage().work_items(run, CONFIG, Upstream(run, "extract"))}
+    items = {i.asset_id: i for i in ExtractStage().work_items(run, CONFIG, Upstream(run, "extract"), None)}
     ok = [r for r in read_stage_records(run, "fetch") if r.status == "ok"]
     assert set(items) == {r.asset_id for r in ok}
     provenance = provenance_by_asset(run)  # written once, by fetch; later stages look it up
     for record in ok:
         assert items[record.asset_id].payload["source"] == record.output
-        assert provenance[record.asset_id]["fileIdentifier"] == record.details["fileIdentifier"]
-        assert provenance[record.asset_id]["provenance"] == record.details["provenance"]
+        assert provenance[record.asset_id] == Provenance(**{k: record.details[k] for k in PROVENANCE_FIELDS})
+        assert provenance[record.asset_id].fileIdentifier == record.details["fileIdentifier"]
 
 
 def test_a_modified_object_is_recorded_never_kept(fetched):

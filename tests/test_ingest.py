@@ -88,7 +88,7 @@ def test_a_gltf_naming_a_file_outside_its_folder_is_rejected(tmp_path):
 
 
 def records_by_file(run):
-    return {Path(r.details["provenance"]["local_path"]).name: r for r in read_stage_records(run, "ingest")}
+    return {Path(r.details["local_path"]).name: r for r in read_stage_records(run, "ingest")}
 
 
 @pytest.mark.timeout(60)

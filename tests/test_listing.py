@@ -52,7 +52,7 @@ def test_filters_by_status_reason_and_stage(sharded, capsys):
     names = {r["file"] for r in dropped}
     assert set(EXPECTED_DROPS) <= names and names <= set(EXPECTED_DROPS) | {"clean_15", "duplicate_skeleton"}
     assert [r["file"] for r in ls_json(capsys, str(run.root), "--reason", "too_few_bones")] == ["too_few_bones"]
-    duplicate = ls_json(capsys, str(run.root), "--reason", "duplicate_of")  # a reason's code before `:`
+    duplicate = ls_json(capsys, str(run.root), "--reason", "duplicate")
     assert len(duplicate) == 1 and duplicate[0]["file"] in ("clean_15", "duplicate_skeleton")
     extracted = ls_json(capsys, str(run.root), "--stage", "extract")
     assert len(extracted) == len(ids) and {r["stage"] for r in extracted} == {"extract"}

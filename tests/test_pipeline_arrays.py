@@ -65,7 +65,54 @@ def test_every_planted_case_is_dropped_with_its_reason_and_value(built):
     pair = sorted([ids["clean_15"], ids["duplicate_skeleton"]])  # same skeleton, different meshes
     records = {r.asset_id: r for r in read_stage_records(run, "filter")}
     assert records[pair[0]].status == "ok"
-    assert records[pair[1]].status == "dropped" and records[pair[1]].reason == f"duplicate_of:{pair[0]}"
+    assert records[pair[1]].status == "dropped" and records[pair[1]].reason == "duplicate"
+    assert records[pair[1]].details["duplicate_of"] == pair[0] and records[pair[1]].details["measure"] == "skeleton"
+    assert all(r.details["duplicate_of"] is None for r in records.values() if r.asset_id != pair[1])
+
+
+def test_each_stage_s_records_hold_its_details_as_typed_columns(built):
+    """Each record file's `details` is the stage's Details struct; a stage's `output` is its own."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    from anymate_data.run.engine import complete_record_files
+    from anymate_data.run.records import details_type
+
+    run, ids, _ = built
+    for stage in (MeasureStage(), FilterStage(), ShardStage()):
+        for path in complete_record_files(run, stage.name):
+            assert pq.read_schema(path).field("details").type == details_type(stage.Details), stage.name
+    measure = pq.read_table(complete_record_files(run, "measure")[0])
+    assert pc.struct_field(measure["details"], "bones").type == "int64"
+    assert pc.struct_field(measure["details"], ["fingerprint", "descriptor"]).type.value_type == "double"
+    extract = {r.asset_id: r for r in read_stage_records(run, "extract")}
+    for record in read_stage_records(run, "measure") + read_stage_records(run, "filter"):
+        assert record.output is None and record.output_hash is None  # they write no per-asset file
+    for record in read_stage_records(run, "measure"):
+        assert record.input_hash == extract[record.asset_id].output_hash  # the rig it read
+    for record in read_stage_records(run, "shard"):
+        assert record.output == run.relative(run.output_path("shard", record.asset_id, f".samples{ASSET_TABLE_SUFFIX}"))
+
+
+@pytest.mark.parametrize("drop", [True, False])
+def test_extract_s_lbs_mismatch_drops_the_asset_unless_configured_not_to(tmp_path, drop):
+    import dataclasses
+
+    from anymate_data.run.records import details_type
+
+    cfg = config()
+    cfg = dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, drop_lbs_mismatch=drop))
+    run = RunDir(tmp_path / "run")
+    ids = write_extracted(run, {name: rig for name, rig in planted_rigs().items() if name.startswith("clean_")},
+                          config=cfg, lbs_mismatch=("clean_12",))
+    for stage in (MeasureStage(), FilterStage()):
+        run_stage(stage, run, cfg, quiet=True)
+    records = {r.asset_id: r for r in read_stage_records(run, "filter")}
+    flagged = records[ids["clean_12"]]
+    assert (flagged.status, flagged.reason) == (("dropped", "lbs_mismatch") if drop else ("ok", None))
+    assert all(r.status == "ok" for a, r in records.items() if a != ids["clean_12"])
+    # One field, carried one way: extract's record says it, and measure does not relay it.
+    assert "lbs_mismatch" not in details_type(MeasureStage.Details).names
 
 
 def test_no_clean_asset_is_dropped(built):
@@ -118,12 +165,12 @@ def test_status_shows_the_funnel_and_splits(built):
 def test_posed_sample_points_are_the_skinned_mesh(built):
     """A posed sample's points lie on the LBS-posed mesh (re-normalized), at the rest sample's faces."""
     run, ids, _ = built
-    train = sorted(r.asset_id for r in read_stage_records(run, "filter") if r.details.get("split") == "train")
+    train = sorted(r.asset_id for r in read_stage_records(run, "filter") if r.details["split"] == "train")
     rows = read_asset_table(run.output_path("shard", train[0], f".samples{ASSET_TABLE_SUFFIX}")).to_pylist()
     rest, posed = rows[0], [r for r in rows if r["pose"] == "keyframe"]
     assert posed, "the chain rigs' bends are far above the pose-variation threshold"
     sample = posed[0]
-    rig = read_rig(run.absolute(next(r.output for r in read_stage_records(run, "filter") if r.asset_id == train[0])))
+    rig = read_rig(run.absolute(next(r.output for r in read_stage_records(run, "extract") if r.asset_id == train[0])))
     k = int(np.flatnonzero(rig.pose_frame == sample["pose_frame"])[0])
     posed_vertices = linear_blend_skinning(rig.vertices, rig.weight_indptr, rig.weight_bones, rig.weight_values,
                                            rig.pose_matrices[k])
@@ -166,10 +213,13 @@ def test_a_fixed_test_list_moves_whole_duplicate_clusters_and_small_marks_sketch
     cfg = dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, test_list=str(listed)))
     run = RunDir(tmp_path / "run")
     ids = write_extracted(run, rigs, source="sketchfab", config=cfg)
-    for stage in (MeasureStage(), FilterStage()):
+    for stage in (MeasureStage(), FilterStage(), ShardStage()):
         run_stage(stage, run, cfg, quiet=True)
     records = {r.asset_id: r for r in read_stage_records(run, "filter")}
     assert records[pair[0]].details["split"] == "test"  # its cluster has a listed member
+    # The shards' index names the dropped twin of a test asset, found from its record's duplicate_of.
+    assert records[pair[1]].details["duplicate_of"] == pair[0]
+    assert json.loads((run.shards / "index.json").read_text())["test_duplicates"] == [pair[1]]
     assert records[ids["clean_10"]].details["split"] == "test"
     kept = [r for r in records.values() if r.status == "ok"]
     assert {r.asset_id for r in kept if r.details["split"] == "test"} == {pair[0], ids["clean_10"]}

@@ -162,7 +162,7 @@ def test_poses_match_the_gltf_oracle(asset, tmp_path):
     assert sorted(str(name) for name in rig.action_names) == ["bend", "bend_1"]
     assert lbs_error_against_oracle(rig, document, blob) < 1e-6
     assert summary["fidelity"]["checked"] and summary["fidelity"]["max"] < 1e-6
-    assert "lbs_mismatch" not in summary["warnings"]
+    assert summary["lbs_mismatch"] is False
 
 
 def test_the_fidelity_check_catches_a_wrong_pose_rule(asset, tmp_path, monkeypatch):
@@ -173,4 +173,4 @@ def test_the_fidelity_check_catches_a_wrong_pose_rule(asset, tmp_path, monkeypat
     summary, rig = extracted(path, tmp_path / "rig.npz")
     assert lbs_error_against_oracle(rig, document, blob) > 1e-2
     assert summary["fidelity"]["max"] > 1e-2
-    assert "lbs_mismatch" in summary["warnings"]
+    assert summary["lbs_mismatch"] is True

@@ -358,8 +358,8 @@ def test_extract_stage_records_equal_with_and_without_the_prescreen(built, tmp_p
         off_record = records["off"][asset_id]
         assert (on.status, on.reason, on.error, on.output_hash) == (
             off_record.status, off_record.reason, off_record.error, off_record.output_hash)
-        assert "prescreen" not in off_record.details
-        if on.details.get("prescreen"):
+        assert off_record.details["prescreen"] is False and off_record.details["prescreen_detail"] is None
+        if on.details["prescreen"]:
             prescreened += 1
             assert on.status == "dropped" and on.details["prescreen_detail"]
     assert prescreened == 2

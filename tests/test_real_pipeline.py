@@ -71,7 +71,7 @@ def test_kept_real_assets_get_a_split_and_no_duplicates(filtered):
     kept = [r for r in read_stage_records(filtered, "filter") if r.status == "ok"]
     assert len(kept) == 11
     assert all(r.details["split"] in ("train", "test") for r in kept)
-    assert not any((r.reason or "").startswith("duplicate_of") for r in read_stage_records(filtered, "filter"))
+    assert not any(r.details["duplicate_of"] for r in read_stage_records(filtered, "filter"))
 
 
 @pytest.fixture(scope="module")

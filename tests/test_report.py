@@ -1,6 +1,6 @@
 """The stats report as a reader sees it: plots whose legends cover no data, histograms with the
 filter's bounds and the assets before and after filtering, whole-number count axes, captions in
-words that tell previews apart, short ids in reasons, and the model's metrics once the run trained."""
+words that tell previews apart, reason codes without ids, and the model's metrics once the run trained."""
 
 import re
 import shutil
@@ -11,7 +11,6 @@ import pytest
 from anymate_data.report.stats import (
     bar_plot,
     choose_previews,
-    display_reason,
     funnel_plot,
     histogram_plot,
     preview_caption,
@@ -98,22 +97,13 @@ def test_previews_show_every_source_both_splits_and_one_assets_keyframes():
     assert choose_previews(rows[:3], 12) == ["s00", "s01", "s02"]
 
 
-def test_a_sha256_in_a_reason_is_shortened_with_the_whole_reason_as_tooltip():
-    digest = "bb14e5f9e23c1c452548e71280082215f94d02dc5ee88b1dc48afc556f6e920d"
-    shown = display_reason(f"duplicate_of:{digest}")
-    assert shown == f'<span title="duplicate_of:{digest}">duplicate_of:bb14e5f9e23c\u2026</span>'
-    assert display_reason("too_few_bones") == "too_few_bones"
-
-
 def test_the_report_of_a_run_reads_well(planted):
     text = write_report(planted).read_text()
     captions = re.findall(r"<figcaption>(.*?)</figcaption>", text)
     assert captions == ["Funnel", "Vertices", "Bones", "Splits", "Sources", "File types", "Previews"]
     assert "128 &lt; vertices &lt; 65,535 and 8 &lt; bones &lt; 64" in text
-    (duplicate,) = re.findall(r'<span title="duplicate_of:([0-9a-f]{64})">duplicate_of:([0-9a-f]{12})\u2026</span>',
-                              text)
-    assert duplicate[0].startswith(duplicate[1])
-    assert not re.search(r">[^<]*[0-9a-f]{64}", text)  # no whole id in the text a reader sees
+    assert "duplicate: 1" in text  # the duplicate's twin is its record's `duplicate_of`, not the reason's
+    assert not re.search(r"[0-9a-f]{64}", text)  # no whole id in the text a reader sees
     assert "<h2>Model</h2>" not in text  # the run did not train
 
 

@@ -1,7 +1,10 @@
 """Records, tasks and resume on disk: the run directory's contract."""
 
+import dataclasses
 import json
 
+import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 
@@ -9,23 +12,59 @@ from anymate_data.config import Config
 from anymate_data.errors import UserError
 from anymate_data.run.atomic import atomic_path, atomic_write_text
 from anymate_data.run.layout import RunDir
-from anymate_data.run.records import RECORD_SCHEMA, Record, read_records, write_records
+from anymate_data.run.records import Record, details_type, read_records, record_schema, write_records
 from anymate_data.run.tasks import Task, TaskStore, WorkItem, bucket_of, make_tasks
 from anymate_data.run.engine import Stage, downstream_of, execute_task, prepare_stage, read_stage_records
+
+
+@dataclasses.dataclass(frozen=True)
+class Inner:
+    bones: int
+    ratio: float | None
+
+
+@dataclasses.dataclass(frozen=True)
+class Outer:
+    counts: Inner | None = None
+    warnings: list[str] = dataclasses.field(default_factory=list)
+    flagged: bool = False
+    points: list[list[float]] = dataclasses.field(default_factory=list)
+
+
+def test_a_details_dataclass_is_an_arrow_struct_field_by_field():
+    assert details_type(Outer) == pa.struct([
+        ("counts", pa.struct([("bones", pa.int64()), ("ratio", pa.float64())])),
+        ("warnings", pa.list_(pa.string())), ("flagged", pa.bool_()), ("points", pa.list_(pa.list_(pa.float64()))),
+    ])
+    assert record_schema(Outer).field("details").type == details_type(Outer)
 
 
 def test_records_round_trip_with_the_documented_schema(tmp_path):
     records = [
         Record("b" * 64, "extract", "failed", reason="timeout", error="120 s", input_hash="x", seconds=1.5),
-        Record("a" * 64, "extract", "ok", input_hash="y", output_hash="z", details={"counts": {"bones": 3}}),
+        Record("a" * 64, "extract", "ok", input_hash="y", output_hash="z",
+               details=Outer(counts=Inner(bones=3, ratio=None), warnings=["w"], points=[[1.0, 2.0, 3.0]])),
+        Record("c" * 64, "extract", "ok", details={"flagged": True}),  # a dict of the fields is completed
     ]
     path = tmp_path / "records.parquet"
-    write_records(path, records)
-    assert pq.read_schema(path).equals(RECORD_SCHEMA)
+    write_records(path, records, Outer)
+    assert pq.read_schema(path).equals(record_schema(Outer))
     back = read_records(path)
-    assert [r.asset_id for r in back] == ["a" * 64, "b" * 64]  # sorted by id
-    assert back[0].details == {"counts": {"bones": 3}}
-    assert back[1].reason == "timeout" and back[1].seconds == 1.5
+    assert [r.asset_id for r in back] == ["a" * 64, "b" * 64, "c" * 64]  # sorted by id
+    assert back[0].details == {"counts": {"bones": 3, "ratio": None}, "warnings": ["w"], "flagged": False,
+                               "points": [[1.0, 2.0, 3.0]]}
+    assert back[1].details is None and back[1].reason == "timeout" and back[1].seconds == 1.5
+    assert back[2].details == {"counts": None, "warnings": [], "flagged": True, "points": []}
+    # A query reads a value by its column, as any Parquet reader does.
+    table = pq.read_table(path)
+    assert pc.struct_field(table["details"], ["counts", "bones"]).to_pylist() == [3, None, None]
+
+
+def test_details_that_are_not_the_stage_s_fields_are_refused(tmp_path):
+    with pytest.raises(TypeError, match="no field colour"):
+        write_records(tmp_path / "r.parquet", [Record("a", "extract", "ok", details={"colour": "red"})], Outer)
+    with pytest.raises(pa.ArrowInvalid):
+        write_records(tmp_path / "r.parquet", [Record("a", "extract", "ok", details={"flagged": "yes"})], Outer)
 
 
 def test_a_record_status_outside_ok_dropped_failed_is_refused():
@@ -68,6 +107,7 @@ class CountingStage(Stage):
     """A stage of this test: records how often each asset was processed, in a file."""
 
     name = "extract"
+    Details = Outer
 
     def __init__(self, log_path, fail_on=()):
         self.log_path = str(log_path)
@@ -76,7 +116,7 @@ class CountingStage(Stage):
     def output_options(self, config):
         return {"fidelity_frames": config.extract.fidelity_frames}
 
-    def work_items(self, run, config, upstream):
+    def work_items(self, run, config, upstream, decided):
         return []
 
     def process(self, item, run, config, resources):
@@ -165,7 +205,7 @@ class SizedStage(CountingStage):
         super().__init__(log_path)
         self.sizes = sizes
 
-    def work_items(self, run, config, upstream):
+    def work_items(self, run, config, upstream, decided):
         return [WorkItem(name, name, {"size": size}) for name, size in self.sizes.items()]
 
     def cost(self, item):

@@ -48,7 +48,8 @@ def test_every_plant_is_caught_and_no_clean_asset_dropped(decided):
                 assert record.status == "ok", (name, record.reason, record.details.get("value"))
                 continue
             (twin_file,) = twin["files"]
-            assert record.reason == f"duplicate_of:{id_of[twin_file]}" and id_of[twin_file] < id_of[name]
+            assert record.reason == "duplicate" and record.details["duplicate_of"] == id_of[twin_file]
+            assert id_of[twin_file] < id_of[name]
             continue
         planted[plant] += 1
         if plant == "duplicate_skeleton":
@@ -56,7 +57,8 @@ def test_every_plant_is_caught_and_no_clean_asset_dropped(decided):
             (source_file,) = source["files"]
             pair = sorted([id_of[name], id_of[source_file]])
             dropped = decision[file_of[pair[1]]]
-            assert dropped.status == "dropped" and dropped.reason == f"duplicate_of:{pair[0]}", name
+            assert dropped.status == "dropped" and dropped.reason == "duplicate", name
+            assert dropped.details["duplicate_of"] == pair[0], name
             assert decision[file_of[pair[0]]].status == "ok"
         else:
             assert record.status == "dropped" and record.reason == plant, (name, record.reason)

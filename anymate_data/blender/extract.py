@@ -1,13 +1,14 @@
 """The `extract` handler: one asset file -> one rig record (anymate_data.rig), inside a Blender worker.
 
 params: `path` (the main file), `asset_root` (the folder the asset may read), `out` (the rig .npz to
-write), `fidelity_tolerance` (default 1e-4: an LBS max error above it adds the warning `lbs_mismatch`;
-the asset stays ok), `fidelity_frames` (default 3 keyframe poses checked), `max_keyframes_per_action`
+write), `fidelity_tolerance` (default 1e-4: an LBS max error above it sets `lbs_mismatch`; the asset
+stays ok), `fidelity_frames` (default 3 keyframe poses checked), `max_keyframes_per_action`
 (default: config's; an action with more keyframes is sampled evenly down to it, warning
 `keyframes_sampled`), `expected_counts` (optional `{"vertices": int}` that an upstream stage knows; a
 mesh far smaller than that is truncated).
 
-Returns counts, fidelity, warnings, timings, blender_version, output_sha256 (JSON-serializable).
+Returns counts, fidelity, lbs_mismatch, warnings, timings, blender_version, output_sha256
+(JSON-serializable).
 
 How an asset ends when there is no rig to write. The rule: a valid file that simply holds no rig is
 *dropped* (it does not belong in the dataset); a file the importer could not read whole, or read
@@ -114,11 +115,10 @@ def extract_asset(params: dict) -> dict:
         warnings.add("texture_references_stripped")
     if imported.error_lines:
         warnings.add("importer_errors")
-    if fidelity["checked"] and fidelity["max"] > tolerance:
-        warnings.add("lbs_mismatch")
     summary = {
         "counts": built.counts,
         "fidelity": fidelity,
+        "lbs_mismatch": bool(fidelity["checked"] and fidelity["max"] > tolerance),
         "warnings": sorted(warnings),
         "timings": {"import_s": imported.import_s, "extract_s": extract_s, "fidelity_s": fidelity_s},
         "blender_version": bpy.app.version_string,

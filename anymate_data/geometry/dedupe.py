@@ -342,7 +342,8 @@ def find_near_duplicates(
     -------
     dict[str, str]
         ``{duplicate id: representative id}``; ids that are their own cluster's representative (or
-        have no duplicate) are absent. Drop reason: ``f"duplicate_of:{representative}"``.
+        have no duplicate) are absent. filter drops a duplicate with reason ``duplicate`` and the
+        representative as its record's ``duplicate_of``.
     """
     ids = _check_ids(ids)
     fingerprints = list(fingerprints)

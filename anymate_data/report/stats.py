@@ -15,7 +15,6 @@ from __future__ import annotations
 import csv
 import html
 import json
-import re
 import shutil
 from collections import Counter
 from pathlib import Path
@@ -31,7 +30,6 @@ from anymate_data.status import run_status
 PREVIEWS = 12
 #: Digits of an asset id shown in the report (as `ls` shows them); the full id is in a tooltip.
 SHORT_ID = 12
-SHA256 = re.compile(r"\b[0-9a-f]{64}\b")
 MEASURED, KEPT, BOUND = "#c9c9c9", "#4a78b5", "#c0504d"
 ACTION_CHARS = 26  # of an action's name in a preview caption (a panel is 3 inches wide)
 
@@ -239,14 +237,15 @@ def write_report(run: RunDir) -> Path:
                 or [r.details.get("counts", {}) for r in extracted])  # before measure: what extract counted
     filter_options = stage_options(run, "filter")
     origin = provenance_by_asset(run)
-    provenance = [origin.get(r.asset_id, {}) for r in (kept_records or extracted)]
+    provenance = [origin.get(r.asset_id) for r in (kept_records or extracted)]
     figures = {"funnel": funnel_plot(status)}
     for key, log in (("vertices", True), ("bones", False)):
         figures[key] = histogram_plot([int(c.get(key, 0)) for c in measured], [int(c.get(key, 0)) for c in kept],
                                       count_bounds(filter_options, key), f"{key} per asset", key, log=log)
     figures["splits"] = bar_plot(dict(status["splits"]), "splits")
-    figures["sources"] = bar_plot(dict(Counter(p.get("source", "?") for p in provenance)), "sources")
-    figures["file_types"] = bar_plot(dict(Counter(p.get("file_type", "?") for p in provenance)), "file types")
+    figures["sources"] = bar_plot(dict(Counter(getattr(p, "source", None) or "?" for p in provenance)), "sources")
+    figures["file_types"] = bar_plot(dict(Counter(getattr(p, "file_type", None) or "?" for p in provenance)),
+                                     "file types")
     samples = preview_samples(run.shards) if (run.shards / "index.json").is_file() else []
     if samples:
         figures["previews"] = preview_plot(samples)
@@ -284,15 +283,6 @@ def read_training(run: RunDir, out: Path) -> dict | None:
             shutil.copyfile(model / "loss_curve.png", tmp)
         training["loss_curve"] = "loss_curve.png"
     return training
-
-
-def display_reason(reason: str) -> str:
-    """A reason as HTML, a 64-hex id in it (`duplicate_of:<sha256>`) shortened; the full reason is the
-    tooltip."""
-    short = SHA256.sub(lambda m: m.group(0)[:SHORT_ID] + "\u2026", reason)
-    if short == reason:
-        return html.escape(reason)
-    return f'<span title="{html.escape(reason)}">{html.escape(short)}</span>'
 
 
 def _figure(key: str, name: str) -> str:
@@ -337,7 +327,7 @@ def render_html(run: RunDir, status: dict, images: dict[str, str], training: dic
                 filter_options: dict | None = None) -> str:
     rows = []
     for stage, counts in status["stages"].items():
-        reasons = ", ".join(f"{display_reason(k)}: {v}"
+        reasons = ", ".join(f"{html.escape(k)}: {v}"
                             for k, v in sorted(counts["reasons"].items(), key=lambda kv: -kv[1]))
         rows.append(f"<tr><td>{stage}</td><td>{counts['ok']}</td><td>{counts['dropped']}</td>"
                     f"<td>{counts['failed']}</td><td>{reasons}</td></tr>")

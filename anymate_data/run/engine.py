@@ -1,10 +1,13 @@
 """The engine: everything that runs a stage on a run directory.
 
 The pipeline is declared once, in `PIPELINE`: each stage with the stages whose records it consumes.
-A stage is a small class (`Stage`): `work_items` lists what it has to do from the records of its
-input stages, which the engine hands it (`Upstream`); `process` turns one item into one `Record`
-(writing the asset's output atomically); `output_options` names the options that shape its outputs;
-`max_attempts` is its retry policy. The engine checks those options against the stage's last run
+A stage is a small class (`Stage`): `Details` is the dataclass of what its records say about an asset
+(their typed `details` column, anymate_data/run/records.py); `decide` is its decision over every asset
+at once, for a stage that needs one (filter: duplicates and splits), made before its work is listed;
+`work_items` lists what it has to do from the records of its input stages, which the engine hands it
+(`Upstream`), and from that decision; `process` turns one item into one `Record` (writing the asset's
+output atomically); `output_options` names the options that shape its outputs; `max_attempts` is its
+retry policy. The engine checks those options against the stage's last run
 (`prepare_stage`, invalidating what depends on it), plans the stage's tasks (`plan_tasks`), hands the
 pending ones to an executor (anymate_data/executors: they only schedule, and call `execute_task`),
 and finalizes and summarizes the stage (`run_stage`). `execute_task` runs one task with its journal
@@ -52,6 +55,14 @@ def command_of(stage: str) -> str:
     return COMMAND_OF_STAGE.get(stage, stage)
 
 
+def upstream_of(stage: str) -> set[str]:
+    """Stages whose records `stage` depends on, directly or not."""
+    found: set[str] = set()
+    for name in PIPELINE.get(stage, ()):
+        found |= {name} | upstream_of(name)
+    return found
+
+
 def downstream_of(stage: str) -> list[str]:
     """Stages whose inputs depend, directly or not, on `stage`."""
     found: list[str] = []
@@ -63,9 +74,12 @@ def downstream_of(stage: str) -> list[str]:
 
 class Stage:
     """Base class of a stage. Subclasses set `name` (a key of `PIPELINE`, which says what the stage
-    consumes) and implement `work_items` and `process`."""
+    consumes) and `Details`, and implement `work_items` and `process`."""
 
     name: str = ""
+    #: The frozen dataclass of what the stage's records say about an asset: its fields are the record
+    #: files' `details` struct (docs/RECORDS.md).
+    Details: type
     #: True when `process` mostly waits on worker processes of its own (extract: Blender): the local
     #: executor then runs the stage's tasks on threads of one process that share `open`'s resources,
     #: with no process pool between it and those workers.
@@ -85,8 +99,15 @@ class Stage:
         """Options that change this stage's outputs; changing them invalidates the stage."""
         return {}
 
-    def work_items(self, run: RunDir, config: Config, upstream: Upstream) -> list[WorkItem]:
-        """What the stage has to do, from the records of its input stages."""
+    def decide(self, run: RunDir, config: Config, upstream: Upstream) -> Any:
+        """The stage's decision over all of its assets at once, where one asset's outcome depends on
+        the others (filter: duplicates, a cluster's split). The engine makes it before the work is
+        listed and hands it to `work_items`, so that each item's input hash covers its part of it.
+        None for a stage whose `process` decides each asset alone."""
+        return None
+
+    def work_items(self, run: RunDir, config: Config, upstream: Upstream, decided: Any) -> list[WorkItem]:
+        """What the stage has to do, from the records of its input stages and `decide`'s decision."""
         raise NotImplementedError
 
     def open(self, run: RunDir, config: Config) -> Any:
@@ -99,9 +120,10 @@ class Stage:
     def process(self, item: WorkItem, run: RunDir, config: Config, resources: Any) -> Record:
         raise NotImplementedError
 
-    def failure_details(self, item: WorkItem) -> dict[str, Any]:
-        """What a dropped or failed record keeps about the asset (e.g. which file it was)."""
-        return {}
+    def failure_details(self, item: WorkItem) -> Any:
+        """The `Details` a dropped or failed record keeps about the asset (e.g. which file it was), or
+        None."""
+        return None
 
     def finalize(self, run: RunDir, config: Config, upstream: Upstream) -> None:
         """Runs once after every task is complete (e.g. packing shards from per-asset outputs)."""
@@ -170,7 +192,7 @@ def execute_task(stage: Stage, run_root: str, config_dict: dict, task: Task) -> 
             record.attempt = attempt
         store.journal(record)
         records.append(record)
-    store.finish(task, records)
+    store.finish(task, records, stage.Details)
     return TaskSummary(task.name, dict(Counter(r.status for r in records)), reused)
 
 
@@ -256,7 +278,8 @@ def invalidate(run: RunDir, stages: list[str]) -> None:
 
 def plan_tasks(stage: Stage, run: RunDir, config: Config) -> tuple[list[Task], list[Task]]:
     """All tasks of the stage, and those not complete yet."""
-    items = stage.work_items(run, config, Upstream(run, stage.name))
+    upstream = Upstream(run, stage.name)
+    items = stage.work_items(run, config, upstream, stage.decide(run, config, upstream))
     tasks = make_tasks(stage.name, items, config.run.task_buckets)
     pending = [t for t in tasks if not TaskStore(run.task_dir(stage.name, t.name)).is_complete(t.digest)]
     pending.sort(key=lambda t: -sum(stage.cost(item) for item in t.items))  # stable: ties keep their order
@@ -284,10 +307,13 @@ def read_stage_records(run: RunDir, stage: str) -> list[Record]:
 
 
 class Upstream:
-    """The records of a stage's input stages (`PIPELINE`), as the engine hands them to the stage."""
+    """The records of a stage's input stages (`PIPELINE`), as the engine hands them to the stage; and,
+    by name, those of any stage it depends on through them (`of`: shard reads the rig's path from
+    extract's record, since each stage's `output` is its own)."""
 
     def __init__(self, run: RunDir, stage: str):
         self.run = run
+        self.stage = stage
         self.stages = PIPELINE.get(stage, ())
 
     def records(self) -> list[Record]:
@@ -298,6 +324,12 @@ class Upstream:
     def ok(self) -> list[Record]:
         """The ok records of the input stages, one per asset, sorted by asset id."""
         return first_per_asset(self.run, self.stages, ok_only=True)
+
+    def of(self, stage: str) -> dict[str, Record]:
+        """{asset id: its ok record} of `stage`, one the stage depends on (directly or not)."""
+        if stage not in upstream_of(self.stage):
+            raise ValueError(f"{self.stage} does not depend on {stage}")
+        return {r.asset_id: r for r in first_per_asset(self.run, (stage,), ok_only=True)}
 
 
 def first_per_asset(run: RunDir, stages: tuple[str, ...], ok_only: bool = False) -> list[Record]:

@@ -8,33 +8,43 @@
 | reason      | string  | reason code for dropped / failed (e.g. `too_few_bones`, `timeout`); null when ok |
 | error       | string  | human-readable message, at most MAX_ERROR_CHARS (the whole text is in the asset's log); null when ok |
 | input_hash  | string  | hash of what the stage consumed for this asset (resume key) |
-| output_hash | string  | sha256 of the stage's per-asset output; null when none |
-| output      | string  | the output's path relative to the run directory; null when none |
+| output_hash | string  | sha256 of the stage's own per-asset output; null when it writes none |
+| output      | string  | the stage's own per-asset output, relative to the run directory; null when it writes none |
 | started_at  | float64 | unix time the asset started |
 | seconds     | float64 | wall time spent on the asset |
 | attempt     | int32   | 1 for the first try; more after a crash of the whole run |
-| details     | string  | JSON object: the stage's measured values (counts, ratios, provenance) |
+| details     | struct  | what the stage says about the asset: its `Details` dataclass as a struct (docs/RECORDS.md); null when it has nothing to say |
 | timings     | string  | JSON object: seconds per step of the asset (e.g. import_s, extract_s) |
 | log         | string  | tail of what the Blender worker printed (extract); null elsewhere |
+
+Each stage declares its `Details`, a frozen dataclass of int / float / str / bool fields, `X | None`,
+`list[X]` and nested dataclasses; `details_type` maps it to the Arrow struct of the stage's record
+files, so a query reads a value by column (`pc.struct_field(table["details"], "bones")`). In Python a
+record's `details` is a plain dict of those fields (every field present once read back), checked
+against the dataclass when the record is written.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import types
+import typing
 from pathlib import Path
 from typing import Any, Iterable
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from anymate_data.errors import UserError
 from anymate_data.run.atomic import atomic_path
 
 STATUSES = ("ok", "dropped", "failed")
 # A message can quote what a file says (a 20 MB URI): records keep this much of it.
 MAX_ERROR_CHARS = 4000
 
-RECORD_SCHEMA = pa.schema(
+#: The columns every stage's records share; `record_schema` adds the stage's `details` after `attempt`.
+BASE_SCHEMA = pa.schema(
     [
         pa.field("asset_id", pa.string(), nullable=False),
         pa.field("stage", pa.string(), nullable=False),
@@ -47,7 +57,6 @@ RECORD_SCHEMA = pa.schema(
         pa.field("started_at", pa.float64()),
         pa.field("seconds", pa.float64()),
         pa.field("attempt", pa.int32()),
-        pa.field("details", pa.string()),
         pa.field("timings", pa.string()),
         pa.field("log", pa.string()),
     ]
@@ -56,6 +65,67 @@ RECORD_SCHEMA = pa.schema(
 # Columns that describe how a run went rather than what it produced: they differ between an
 # interrupted-and-resumed run and an uninterrupted one.
 TIMING_COLUMNS = ("started_at", "seconds", "attempt", "timings", "log")
+
+_SCALARS = {int: pa.int64(), float: pa.float64(), str: pa.string(), bool: pa.bool_()}
+
+
+def _optional_of(hint) -> Any:
+    """X for `X | None`, else the hint itself."""
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        (inner,) = [a for a in typing.get_args(hint) if a is not type(None)]
+        return inner
+    return hint
+
+
+def arrow_type(hint) -> pa.DataType:
+    """The Arrow type of a `Details` field's annotation (every Arrow field is nullable)."""
+    hint = _optional_of(hint)
+    if typing.get_origin(hint) is list:
+        return pa.list_(arrow_type(typing.get_args(hint)[0]))
+    if dataclasses.is_dataclass(hint):
+        return details_type(hint)
+    if hint in _SCALARS:
+        return _SCALARS[hint]
+    raise TypeError(f"a Details field cannot be {hint!r}")
+
+
+def details_type(cls: type) -> pa.StructType:
+    """The Arrow struct of a `Details` dataclass, field by field."""
+    hints = typing.get_type_hints(cls)
+    return pa.struct([pa.field(f.name, arrow_type(hints[f.name])) for f in dataclasses.fields(cls)])
+
+
+def record_schema(details: type) -> pa.Schema:
+    """The schema of a stage's record files: the shared columns and the stage's `details` struct."""
+    return BASE_SCHEMA.insert(BASE_SCHEMA.get_field_index("attempt") + 1, pa.field("details", details_type(details)))
+
+
+def _convert(hint, value):
+    hint = _optional_of(hint)
+    if value is None:
+        return None
+    if typing.get_origin(hint) is list:
+        return [_convert(typing.get_args(hint)[0], v) for v in value]
+    if dataclasses.is_dataclass(hint):
+        return value if isinstance(value, hint) else details_from_dict(hint, value)
+    return value
+
+
+def details_from_dict(cls: type, data: dict) -> Any:
+    """`data` as the dataclass `cls` (nested ones too): a key `cls` has no field for is an error."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise TypeError(f"{cls.__name__} has no field {', '.join(unknown)}")
+    hints = typing.get_type_hints(cls)
+    return cls(**{k: _convert(hints[k], v) for k, v in data.items()})
+
+
+def details_dict(details: Any) -> dict | None:
+    """A record's details as the plain dict it keeps: a `Details` dataclass becomes its fields."""
+    if details is None or isinstance(details, dict):
+        return details
+    return dataclasses.asdict(details)
 
 
 @dataclasses.dataclass
@@ -71,7 +141,8 @@ class Record:
     started_at: float | None = None
     seconds: float | None = None
     attempt: int = 1
-    details: dict[str, Any] = dataclasses.field(default_factory=dict)
+    #: The stage's `Details` (given as the dataclass or a dict of its fields; kept as the dict).
+    details: dict[str, Any] | None = None
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
     log: str | None = None
 
@@ -80,17 +151,19 @@ class Record:
             raise ValueError(f"record status must be one of {STATUSES}, got {self.status!r}")
         if self.error is not None and len(self.error) > MAX_ERROR_CHARS:
             self.error = cut_message(self.error)
+        self.details = details_dict(self.details)
 
-    def to_row(self) -> dict[str, Any]:
+    def to_row(self, details: type | None = None) -> dict[str, Any]:
+        """The record's row; with the stage's `Details` class, its details checked and completed by it."""
         row = dataclasses.asdict(self)
-        row["details"] = json.dumps(self.details, sort_keys=True, default=_json_default)
+        if details is not None and self.details is not None:
+            row["details"] = dataclasses.asdict(details_from_dict(details, self.details))
         row["timings"] = json.dumps(self.timings, sort_keys=True)
         return row
 
     @classmethod
     def from_row(cls, row: dict[str, Any]) -> "Record":
         row = dict(row)
-        row["details"] = json.loads(row.get("details") or "{}")
         row["timings"] = json.loads(row.get("timings") or "{}")
         return cls(**{k: row.get(k) for k in (f.name for f in dataclasses.fields(cls))})
 
@@ -110,25 +183,23 @@ def cut_message(text: str, limit: int = MAX_ERROR_CHARS) -> str:
     return text[: limit - len(note)] + note
 
 
-def _json_default(value):
-    # numpy scalars and arrays in details
-    if hasattr(value, "tolist"):
-        return value.tolist()
-    raise TypeError(f"not JSON serializable: {type(value).__name__}")
+def records_table(records: Iterable[Record], details: type) -> pa.Table:
+    """The records as a table of `record_schema(details)`: `details` is the stage's `Details` class."""
+    rows = [r.to_row(details) for r in records]
+    return pa.Table.from_pylist(rows, schema=record_schema(details))
 
 
-def records_table(records: Iterable[Record]) -> pa.Table:
-    rows = [r.to_row() for r in records]
-    return pa.Table.from_pylist(rows, schema=RECORD_SCHEMA)
-
-
-def write_records(path: Path, records: Iterable[Record]) -> None:
+def write_records(path: Path, records: Iterable[Record], details: type) -> None:
     """Write records sorted by asset id (deterministic files), atomically."""
-    table = records_table(sorted(records, key=lambda r: r.asset_id))
+    table = records_table(sorted(records, key=lambda r: r.asset_id), details)
     with atomic_path(Path(path)) as tmp:
         pq.write_table(table, tmp, compression="zstd")
 
 
 def read_records(path: Path) -> list[Record]:
-    table = pq.read_table(Path(path), schema=RECORD_SCHEMA)
+    """The records of one file, in the schema it was written with."""
+    table = pq.read_table(Path(path))
+    if not pa.types.is_struct(table.schema.field("details").type):  # a JSON string: the untyped layout
+        raise UserError(f"{path} holds records of an earlier anymate-data (details as JSON text); "
+                        "redo the stage that wrote them with --force")
     return [Record.from_row(row) for row in table.to_pylist()]

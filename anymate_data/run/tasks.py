@@ -112,8 +112,9 @@ class TaskStore:
         atomic_write_text(path, str(attempts))
         return attempts
 
-    def finish(self, task: Task, records: list[Record]) -> None:
-        """Records first, then the completion marker, then the journal goes."""
-        write_records(self.records_path, records)
+    def finish(self, task: Task, records: list[Record], details: type) -> None:
+        """Records first (`details`: the stage's `Details` class), then the completion marker, then the
+        journal goes."""
+        write_records(self.records_path, records, details)
         atomic_write_json(self.done_path, {"digest": task.digest, "records": len(records)})
         shutil.rmtree(self.journal_dir, ignore_errors=True)

@@ -9,13 +9,25 @@ atomically, to `stages/extract/outputs/<id[:2]>/<id>.npz`.
 With `extract.prescreen` (default on) the supervisor first asks `anymate_data.formats.prescreen`
 whether the file certainly holds no skin; when it says so, and the pre-import checks that Blender's
 path runs first (anymate_data.formats.prepare) pass, the asset ends `dropped` with the reason and
-message Blender's path gives, `details["prescreen"] = True` and the pre-screen's own words in
-`details["prescreen_detail"]`, and no worker sees it. The option is not one of the output options:
-it changes no outcome and no rig, only how fast an unrigged file ends.
+message Blender's path gives, `prescreen` true and the pre-screen's own words in `prescreen_detail`,
+and no worker sees it. The option is not one of the output options: it changes no outcome and no rig,
+only how fast an unrigged file ends.
+
+Record details (`ExtractStage.Details`), from the worker's summary:
+
+| field | type | meaning |
+|---|---|---|
+| blender_version | str | the Blender that imported the file |
+| counts | `Counts` | vertices, faces, bones (after pruning), bones_before_pruning, actions, keyframes, meshes_merged, loose_parts_dropped, unweighted_vertices, poses_left_out_for_shape_keys, armatures |
+| fidelity | `Fidelity` | the LBS check: checked, max and p99 (of the bbox diagonal), the checked frames (action, frame, max, p99), why not checked |
+| lbs_mismatch | bool | the LBS check's max error is above `extract.fidelity_tolerance` (filter drops the asset) |
+| warnings | list[str] | what the import noticed and the rig keeps (e.g. `weights_not_normalized`, `shape_key_motion`) |
+| prescreen, prescreen_detail | bool, str | the pre-screen dropped the file, and why |
 """
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -23,12 +35,55 @@ from pathlib import Path
 from anymate_data.config import Config
 from anymate_data.run.layout import RunDir
 from anymate_data.rig import RIG_FORMAT_VERSION
-from anymate_data.run.records import MAX_ERROR_CHARS, Record
+from anymate_data.run.records import MAX_ERROR_CHARS, Record, details_from_dict
 from anymate_data.run.tasks import WorkItem
 from anymate_data.run.engine import Stage, Upstream
 
+@dataclasses.dataclass(frozen=True)
+class Counts:
+    vertices: int
+    faces: int
+    bones: int
+    bones_before_pruning: int
+    actions: int
+    keyframes: int
+    meshes_merged: int
+    loose_parts_dropped: int
+    unweighted_vertices: int
+    poses_left_out_for_shape_keys: int
+    armatures: int
+
+
+@dataclasses.dataclass(frozen=True)
+class CheckedFrame:
+    action: str
+    frame: float
+    max: float
+    p99: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Fidelity:
+    checked: bool
+    frames: list[CheckedFrame]
+    max: float | None
+    p99: float | None
+    reason: str | None = None  # why it was not checked
+
+
+@dataclasses.dataclass(frozen=True)
+class ExtractDetails:
+    blender_version: str | None = None
+    counts: Counts | None = None
+    fidelity: Fidelity | None = None
+    lbs_mismatch: bool = False
+    warnings: list[str] = dataclasses.field(default_factory=list)
+    prescreen: bool = False
+    prescreen_detail: str | None = None
+
+
 # Result keys of the worker's extract handler that go into the record's details.
-DETAIL_KEYS = ("counts", "fidelity", "warnings", "blender_version")
+DETAIL_KEYS = ("blender_version", "counts", "fidelity", "lbs_mismatch", "warnings")
 
 
 def worker_config(config: Config):
@@ -43,6 +98,7 @@ def worker_config(config: Config):
 
 class ExtractStage(Stage):
     name = "extract"
+    Details = ExtractDetails
     waits_on_workers = True  # the work is in Blender processes; threads here only supervise them
 
     def output_options(self, config: Config) -> dict:
@@ -51,7 +107,7 @@ class ExtractStage(Stage):
                 "max_keyframes_per_action": config.extract.max_keyframes_per_action,
                 "rig_format_version": RIG_FORMAT_VERSION}
 
-    def work_items(self, run: RunDir, config: Config, upstream: Upstream) -> list[WorkItem]:
+    def work_items(self, run: RunDir, config: Config, upstream: Upstream, decided: None) -> list[WorkItem]:
         items = []
         for record in upstream.ok():
             payload = {"source": record.output, "size_bytes": _size(run.absolute(record.output))}
@@ -63,7 +119,7 @@ class ExtractStage(Stage):
 
     def versions(self, records: list[Record]) -> dict[str, str]:
         # From the records, so that no worker is started for it.
-        found = {r.details.get("blender_version") for r in records} - {None}
+        found = {(r.details or {}).get("blender_version") for r in records} - {None}
         return {"blender": ", ".join(sorted(found))} if found else {}
 
     def open(self, run: RunDir, config: Config):
@@ -95,7 +151,7 @@ class ExtractStage(Stage):
             "max_keyframes_per_action": config.extract.max_keyframes_per_action,
         }
         job = pool.run("extract", params, str(log))
-        details = {k: job.result[k] for k in DETAIL_KEYS if k in (job.result or {})}
+        details = details_from_dict(ExtractDetails, {k: job.result[k] for k in DETAIL_KEYS if k in (job.result or {})})
         ok = job.status == "ok"
         if job.error and len(job.error) > MAX_ERROR_CHARS:
             with open(log, "a", encoding="utf-8") as handle:  # the record keeps a cut; the log the whole
@@ -135,7 +191,7 @@ class ExtractStage(Stage):
             item.asset_id, self.name, "dropped",
             reason=verdict.reason, error=verdict.message,
             seconds=seconds,
-            details={"prescreen": True, "prescreen_detail": verdict.detail},
+            details=ExtractDetails(prescreen=True, prescreen_detail=verdict.detail),
             timings={"prescreen_s": seconds},
         )
 

@@ -12,6 +12,11 @@ Three steps (anymate_data/fetch/ holds each):
 
 The asset id is the sha256 the annotations give; an ok record's file has exactly that sha256. The
 stage's options come from its constructor or from the `[fetch]` section of the configuration.
+
+Record details (`FetchStage.Details`): the candidate's provenance (`anymate_data.run.provenance.Provenance`:
+source, license, file_type, file, fileIdentifier, sha256, repo, commit, path_in_repo, annotations,
+also_at), once downloaded the files (`sidecars`, `size_bytes`), and `new_sha256` when the file found
+no longer has the annotated sha256.
 """
 
 from __future__ import annotations
@@ -42,12 +47,16 @@ from anymate_data.fetch.download import DownloadPlan, download_candidates
 from anymate_data.fetch.options import SUPPORTED_SOURCES, TARGET_FILE_TYPES, FetchSection
 from anymate_data.run.engine import Stage, StageResult, Upstream, prepare_stage, run_stage
 from anymate_data.run.layout import RunDir
+from anymate_data.run.provenance import PROVENANCE_FIELDS, Registration
 from anymate_data.run.records import Record
 from anymate_data.run.tasks import WorkItem
 
 LOCK_WAIT_S = 10.0
-PROVENANCE_KEYS = ("source", "fileIdentifier", "license", "sha256", "repo", "commit", "path_in_repo",
-                   "annotations", "also_at")
+
+
+@dataclasses.dataclass(frozen=True)
+class FetchDetails(Registration):
+    new_sha256: str | None = None  # what the file found hashes to, when not the annotated sha256
 
 
 def candidates_path(run: RunDir) -> Path:
@@ -56,6 +65,7 @@ def candidates_path(run: RunDir) -> Path:
 
 class FetchStage(Stage):
     name = "fetch"
+    Details = FetchDetails
 
     def __init__(self, options: FetchSection | None = None):
         self.options = options
@@ -63,7 +73,7 @@ class FetchStage(Stage):
     def options_for(self, config: Config) -> FetchSection:
         return self.options or getattr(config, "fetch", None) or FetchSection()
 
-    def work_items(self, run: RunDir, config: Config, upstream: Upstream) -> list[WorkItem]:
+    def work_items(self, run: RunDir, config: Config, upstream: Upstream, decided: None) -> list[WorkItem]:
         # The input hash covers the candidate and its download outcome: a retried download that ends
         # differently redoes the record, everything else is reused.
         items = []
@@ -86,25 +96,23 @@ class FetchStage(Stage):
             return Record(item.asset_id, self.name, "failed", reason="not_downloaded",
                           error="no download outcome yet; rerun fetch", details=details)
         if outcome["status"] != "ok":
-            if outcome.get("new_sha256"):
-                details["new_sha256"] = outcome["new_sha256"]
+            details = dataclasses.replace(details, new_sha256=outcome.get("new_sha256"))
             return Record(item.asset_id, self.name, "failed", reason=outcome["reason"], error=outcome["message"],
                           details=details)
         main = run.absolute(outcome["output"])
         if not main.is_file() or main.stat().st_size != outcome["size_bytes"]:
             return Record(item.asset_id, self.name, "failed", reason="not_downloaded",
                           error=f"{outcome['output']} is gone from the run; rerun fetch", details=details)
-        details.update(file=outcome["file"], sidecars=outcome["sidecars"], size_bytes=outcome["size_bytes"])
+        details = dataclasses.replace(details, file=outcome["file"], sidecars=outcome["sidecars"],
+                                      size_bytes=outcome["size_bytes"])
         return Record(item.asset_id, self.name, "ok", output=outcome["output"], output_hash=item.asset_id,
                       details=details)
 
 
-def candidate_details(candidate: dict) -> dict:
-    """What the record (and, through extract, the shards) carries about where the asset came from."""
-    details = {k: candidate[k] for k in ("source", "license", "file_type", "fileIdentifier", "sha256", "repo",
-                                         "commit") if candidate.get(k) is not None}
-    details["provenance"] = {k: candidate[k] for k in PROVENANCE_KEYS if candidate.get(k)}
-    return details
+def candidate_details(candidate: dict) -> FetchDetails:
+    """What the record says about where the asset came from (the shards' provenance, looked up by id)."""
+    return FetchDetails(**{k: candidate[k] for k in PROVENANCE_FIELDS
+                           if k in candidate and candidate[k] is not None})
 
 
 def drop_message(candidate: dict) -> str:

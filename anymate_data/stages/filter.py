@@ -14,8 +14,8 @@ Rules, in order (the first that applies is the reason; thresholds in `[filter]`,
 | `unweighted_vertices` | unweighted fraction > max_unweighted_fraction (0.05) |
 | `low_weight_sums`     | fraction of weighted vertices whose file weights summed below 0.9 > 0.5 |
 | `zero_length_bones`   | fraction of bones of zero length > 0.5 |
-| `lbs_mismatch`        | extract's fidelity check failed (drop_lbs_mismatch) |
-| `duplicate_of:<id>`   | the same mesh as <id>, or a near-duplicate skeleton of <id> (Chamfer < duplicate_threshold) |
+| `lbs_mismatch`        | extract's record says `lbs_mismatch` (its fidelity check failed; drop_lbs_mismatch) |
+| `duplicate`           | the same mesh as `duplicate_of`, or a near-duplicate skeleton of it (Chamfer < duplicate_threshold) |
 
 Duplicates are found among the assets that pass the other rules, before the split, and the cluster's
 representative is the smallest asset id; so a cluster never straddles train and test. The split is
@@ -23,12 +23,25 @@ decided by a hash of the representative's id (test when below `test_fraction`), 
 list: a cluster with any member on the list goes to test. `small` marks training assets from the
 sketchfab source (Objaverse 1.0).
 
-Decisions need every asset at once (duplicates), so they are computed when the stage lists its work;
-each asset's record is then written by its task like any other stage's.
+Decisions need every asset at once, so they are the stage's `decide` step, which the engine runs
+before it lists the work (anymate_data/run/engine.py); each asset's item carries its decision, and its
+task writes the record like any other stage's. The stage writes no per-asset file (`output` is null).
+
+Record details (`FilterStage.Details`):
+
+| field | type | meaning |
+|---|---|---|
+| measured | `Measured` | measure's values (anymate_data/stages/measure.py) but the fingerprint |
+| split | str | `train` or `test` (kept assets) |
+| small | bool | a kept training asset of `filter.small_sources` |
+| measure | str | the measured value the reason's rule read (`same_mesh` or `skeleton` for a duplicate) |
+| value, threshold | float | that value and the rule's threshold (null where the rule has none) |
+| duplicate_of | str | the id of the kept asset a `duplicate` duplicates |
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -40,12 +53,38 @@ from anymate_data.run.records import Record
 from anymate_data.run.tasks import WorkItem
 from anymate_data.run.engine import Stage, Upstream
 from anymate_data.run.provenance import provenance_by_asset
+from anymate_data.stages.measure import Measured
 
 SPLIT_SALT = "anymate-split-v1"
+DUPLICATE = "duplicate"
 
 
-def count_rules(m: dict, f) -> list[tuple[str, bool, str, float | None, float | None]]:
-    """(reason, applies, measured key, value, threshold) for each per-asset rule, in order."""
+@dataclasses.dataclass(frozen=True)
+class Verdict:
+    """What `decide` says of one asset besides its status and reason."""
+
+    split: str | None = None
+    small: bool = False
+    measure: str | None = None
+    value: float | None = None
+    threshold: float | None = None
+    duplicate_of: str | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Decision(Verdict):
+    status: str = dataclasses.field(kw_only=True)
+    reason: str | None = dataclasses.field(default=None, kw_only=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class FilterDetails(Verdict):
+    measured: Measured = dataclasses.field(kw_only=True)
+
+
+def count_rules(m: dict, f, lbs_mismatch: bool) -> list[tuple[str, bool, str, float | None, float | None]]:
+    """(reason, applies, measured key, value, threshold) for each per-asset rule, in order: `m` is
+    measure's details, `lbs_mismatch` extract's."""
     return [
         ("non_finite", not m["finite"], "finite", None, None),
         ("degenerate_mesh", m["faces"] == 0 or m["surface_area"] <= 0.0, "surface_area", m["surface_area"], 0.0),
@@ -61,14 +100,14 @@ def count_rules(m: dict, f) -> list[tuple[str, bool, str, float | None, float | 
          m["low_weight_fraction"], f.max_low_weight_fraction),
         ("zero_length_bones", m["zero_length_fraction"] > f.max_zero_length_fraction, "zero_length_fraction",
          m["zero_length_fraction"], f.max_zero_length_fraction),
-        ("lbs_mismatch", f.drop_lbs_mismatch and m.get("lbs_mismatch", False), "lbs_mismatch", None, None),
+        ("lbs_mismatch", f.drop_lbs_mismatch and lbs_mismatch, "lbs_mismatch", None, None),
     ]
 
 
-def first_drop(m: dict, f) -> dict | None:
-    for reason, applies, key, value, threshold in count_rules(m, f):
+def first_drop(m: dict, f, lbs_mismatch: bool) -> Decision | None:
+    for reason, applies, key, value, threshold in count_rules(m, f, lbs_mismatch):
         if applies:
-            return {"reason": reason, "measure": key, "value": value, "threshold": threshold}
+            return Decision(status="dropped", reason=reason, measure=key, value=value, threshold=threshold)
     return None
 
 
@@ -88,22 +127,23 @@ def load_test_list(path: str | None) -> set[str]:
     return {line.strip() for line in lines if line.strip() and not line.startswith("#")}
 
 
-def decide(measures: dict[str, dict], config: Config, sources: dict[str, str | None] | None = None
-           ) -> dict[str, dict]:
-    """The decision for every asset id: {"status", "reason", ...measured value, split, small}.
+def decide(measures: dict[str, dict], config: Config, sources: dict[str, str | None] | None = None,
+           lbs_mismatch: dict[str, bool] | None = None) -> dict[str, Decision]:
+    """The decision for every asset id.
 
-    sources : {asset id: the source it came from} (`small` takes `filter.small_sources` assets).
+    measures : {asset id: measure's details}. sources : {asset id: the source it came from} (`small`
+    takes `filter.small_sources` assets). lbs_mismatch : {asset id: extract's `lbs_mismatch`}.
     """
     from anymate_data.geometry.dedupe import exact_duplicate_groups, find_near_duplicates
     from anymate_data.stages.measure import fingerprint_from_dict
 
     f = config.filter
-    decisions: dict[str, dict] = {}
+    decisions: dict[str, Decision] = {}
     survivors = []
     for asset_id in sorted(measures):
-        drop = first_drop(measures[asset_id], f)
+        drop = first_drop(measures[asset_id], f, (lbs_mismatch or {}).get(asset_id, False))
         if drop:
-            decisions[asset_id] = {"status": "dropped", **drop}
+            decisions[asset_id] = drop
         else:
             survivors.append(asset_id)
 
@@ -128,45 +168,49 @@ def decide(measures: dict[str, dict], config: Config, sources: dict[str, str | N
         rep = representative[asset_id]
         if rep != asset_id:
             how = "same_mesh" if measures[rep]["mesh_hash"] == measures[asset_id]["mesh_hash"] else "skeleton"
-            decisions[asset_id] = {"status": "dropped", "reason": f"duplicate_of:{rep}", "measure": how,
-                                   "value": None, "threshold": f.duplicate_threshold}
+            decisions[asset_id] = Decision(status="dropped", reason=DUPLICATE, measure=how,
+                                           threshold=f.duplicate_threshold, duplicate_of=rep)
             continue
         in_test = cluster_in_test[rep] if test_list else test_hash_fraction(rep) < f.test_fraction
         split = "test" if in_test else "train"
         source = (sources or {}).get(asset_id)
-        decisions[asset_id] = {"status": "ok", "reason": None, "split": split,
-                               "small": split == "train" and source in f.small_sources}
+        decisions[asset_id] = Decision(status="ok", split=split, small=split == "train" and source in f.small_sources)
     return decisions
 
 
 class FilterStage(Stage):
     name = "filter"
+    Details = FilterDetails
 
     def output_options(self, config: Config) -> dict:
         return json.loads(json.dumps(config.to_dict()["filter"]))
 
-    def work_items(self, run: RunDir, config: Config, upstream: Upstream) -> list[WorkItem]:
-        measured = {r.asset_id: r for r in upstream.ok()}
-        sources = {a: p.get("source") for a, p in provenance_by_asset(run).items()}
-        decisions = decide({a: r.details for a, r in measured.items()}, config, sources)
+    def decide(self, run: RunDir, config: Config, upstream: Upstream) -> dict[str, Decision]:
+        """Every measured asset's decision, from measure's values, extract's `lbs_mismatch` and the
+        sources of the assets' provenance."""
+        measured = {r.asset_id: r.details for r in upstream.ok()}
+        extracted = upstream.of("extract")
+        sources = {a: p.source for a, p in provenance_by_asset(run).items()}
+        return decide(measured, config, sources, {a: extracted[a].details["lbs_mismatch"] for a in measured})
+
+    def work_items(self, run: RunDir, config: Config, upstream: Upstream,
+                   decided: dict[str, Decision]) -> list[WorkItem]:
         items = []
-        for asset_id, decision in decisions.items():
-            record = measured[asset_id]
-            key = json.dumps([record.output_hash, decision], sort_keys=True)
-            payload = {"decision": decision, "rig": record.output, "measured": summary_of(record.details)}
-            items.append(WorkItem(asset_id, hashlib.sha256(key.encode()).hexdigest(), payload))
+        for record in upstream.ok():
+            decision = dataclasses.asdict(decided[record.asset_id])
+            # The rig measure read (its input) and the decision: a change of either redoes the record.
+            key = json.dumps([record.input_hash, decision], sort_keys=True)
+            payload = {"decision": decision, "measured": measured_of(record.details)}
+            items.append(WorkItem(record.asset_id, hashlib.sha256(key.encode()).hexdigest(), payload))
         return items
 
     def process(self, item: WorkItem, run: RunDir, config: Config, resources) -> Record:
         decision = dict(item.payload["decision"])
-        status = decision.pop("status")
-        reason = decision.pop("reason")
-        measured = dict(item.payload["measured"])
-        details = {**decision, "measured": measured}
-        return Record(item.asset_id, self.name, status, reason=reason, output=item.payload["rig"],
-                      error=None, details=details)
+        status, reason = decision.pop("status"), decision.pop("reason")
+        return Record(item.asset_id, self.name, status, reason=reason,
+                      details=FilterDetails(measured=item.payload["measured"], **decision))
 
 
-def summary_of(measures: dict) -> dict:
+def measured_of(measures: dict) -> dict:
     """The measured values kept in the filter record (the fingerprint stays in measure's record)."""
-    return {k: v for k, v in measures.items() if k not in ("fingerprint",)}
+    return {f.name: measures[f.name] for f in dataclasses.fields(Measured)}

@@ -5,6 +5,11 @@ the sidecar files it names (buffers, images) as the reference policy allows (doc
 buffer it may not read refuses the asset, an image it may not read stays behind. Files are copied
 into `RUN/sources/<id[:2]>/<id>/`, so later stages never read outside the run. Ingest accumulates:
 assets registered by earlier calls stay registered.
+
+Record details (`IngestStage.Details`): the provenance fields ingest knows (`source`, `license`,
+`file_type`, `file`, `local_path`: anymate_data/run/provenance.py), the files copied (`sidecars`,
+`size_bytes`) and the references a glTF may not read that were left behind (`stripped_references`).
+A refused path's record keeps `file`, `source`, `license` and `local_path`.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from anymate_data.formats.sidecars import TOO_LARGE, asset_files
 from anymate_data.hashing import sha256_file
 from anymate_data.run.atomic import atomic_dir
 from anymate_data.run.layout import RunDir
+from anymate_data.run.provenance import Registration
 from anymate_data.run.records import Record
 from anymate_data.run.tasks import WorkItem
 from anymate_data.run.engine import Stage, Upstream, read_stage_records
@@ -33,6 +39,11 @@ ASSET_EXTENSIONS = (".fbx", ".dae", ".gltf", ".glb")
 SYMLINK_REJECTED = "symlink_rejected"
 NOT_A_REGULAR_FILE = "not_a_regular_file"
 MAX_LISTED = 20  # stripped references named in a record's details
+
+
+@dataclasses.dataclass(frozen=True)
+class IngestDetails(Registration):
+    stripped_references: list[str] = dataclasses.field(default_factory=list)  # at most MAX_LISTED
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,13 +108,14 @@ def _refusal(path: Path, mode: int) -> Refusal:
 
 class IngestStage(Stage):
     name = "ingest"
+    Details = IngestDetails
 
     def __init__(self, paths: list[str], source: str = "local", license: str = "unknown"):
         self.paths = list(paths)
         self.source = source
         self.license = license
 
-    def work_items(self, run: RunDir, config: Config, upstream: Upstream) -> list[WorkItem]:
+    def work_items(self, run: RunDir, config: Config, upstream: Upstream, decided: None) -> list[WorkItem]:
         # Earlier registrations are listed again with their old input hash, so they are reused as-is;
         # the same path given again hashes the same, so ingest is idempotent.
         items: dict[str, WorkItem] = {
@@ -127,12 +139,12 @@ class IngestStage(Stage):
             items.setdefault(asset_id, WorkItem(asset_id, f"refused:{refusal.reason}", payload))
         return list(items.values())
 
-    def failure_details(self, item: WorkItem) -> dict:
+    def failure_details(self, item: WorkItem) -> IngestDetails | None:
         path = item.payload.get("path")
         if not path:
-            return {}
-        return {"file": Path(path).name, "source": item.payload.get("source"),
-                "license": item.payload.get("license"), "provenance": {"local_path": path}}
+            return None
+        return IngestDetails(file=Path(path).name, source=item.payload.get("source"),
+                             license=item.payload.get("license"), local_path=path)
 
     def process(self, item: WorkItem, run: RunDir, config: Config, resources) -> Record:
         payload = item.payload
@@ -158,15 +170,14 @@ class IngestStage(Stage):
             item.asset_id, self.name, "ok",
             output=run.relative(main),
             output_hash=item.asset_id,
-            details={
-                "source": payload["source"],
-                "license": payload["license"],
-                "file_type": source.suffix.lower().lstrip("."),
-                "file": source.name,
-                "sidecars": sidecars,
-                **({"stripped_references": [shown(uri) for uri in files.stripped[:MAX_LISTED]]}
-                   if files.stripped else {}),
-                "size_bytes": main.stat().st_size,
-                "provenance": {"local_path": str(source)},
-            },
+            details=IngestDetails(
+                source=payload["source"],
+                license=payload["license"],
+                file_type=source.suffix.lower().lstrip("."),
+                file=source.name,
+                local_path=str(source),
+                sidecars=list(sidecars),
+                size_bytes=main.stat().st_size,
+                stripped_references=[shown(uri) for uri in files.stripped[:MAX_LISTED]],
+            ),
         )

@@ -8,7 +8,18 @@ their rest-pose surface positions (same faces and barycentric coordinates, so we
 exactly), the bones move with their own matrices, and the posed sample is re-centered and re-scaled
 into [-1, 1] before its tails are repaired. Each asset's rows go to per-asset tables (Arrow IPC); once
 all tasks are done, `finalize` packs them into the shards (anymate_data/shards/writer.py) with the
-index, and the shards replace the previous ones whole.
+index, and the shards replace the previous ones whole. The rig is extract's output, found from
+extract's record; the provenance columns come from the registering stages' records, by asset id.
+
+A record's `output` is the asset's samples table. Record details (`ShardStage.Details`):
+
+| field | type | meaning |
+|---|---|---|
+| split | str | the filter's split |
+| samples | int | rows written: the rest pose and the keyframe poses |
+| poses | list[str] | the keyframe samples' ids |
+| tails_moved, bones_added | int | what tail repair did to the rest skeleton |
+| weight_fallback_points | int | points whose face had no weight, given the nearest weighted vertex's |
 """
 
 from __future__ import annotations
@@ -30,14 +41,25 @@ from anymate_data.run.tasks import WorkItem
 from anymate_data.shards.schema import SCHEMA_VERSION
 from anymate_data.shards.writer import ASSET_TABLE_SUFFIX, pack_shards, rows_to_table, write_asset_table
 from anymate_data.run.engine import Stage, Upstream, read_stage_records
-from anymate_data.run.provenance import provenance_by_asset
+from anymate_data.run.provenance import Provenance, provenance_by_asset
 
 PROVENANCE_COLUMNS = {"source": "source", "file_identifier": "fileIdentifier", "license": "license",
                       "sha256": "sha256", "file_type": "file_type"}
 
 
-def provenance_columns(asset_id: str, provenance: dict) -> dict:
-    values = {column: provenance.get(key) for column, key in PROVENANCE_COLUMNS.items()}
+@dataclasses.dataclass(frozen=True)
+class ShardDetails:
+    split: str
+    samples: int
+    poses: list[str]
+    tails_moved: int
+    bones_added: int
+    weight_fallback_points: int
+
+
+def provenance_columns(asset_id: str, provenance: Provenance | None) -> dict:
+    """The shards' provenance columns of an asset (every one null where nothing registered it)."""
+    values = {column: getattr(provenance, key, None) for column, key in PROVENANCE_COLUMNS.items()}
     values["sha256"] = values["sha256"] or asset_id
     return {k: (str(v) if v is not None else None) for k, v in values.items()}
 
@@ -107,7 +129,8 @@ def posed_surfaces(corners: SampledCorners, matrices: np.ndarray, sample) -> tup
     return points.reshape(n_poses, -1, 3), normals.reshape(n_poses, -1, 3)
 
 
-def asset_rows(asset_id: str, rig: Rig, split: str, small: bool, provenance: dict, config: Config) -> tuple[list[dict], dict]:
+def asset_rows(asset_id: str, rig: Rig, split: str, small: bool, provenance: Provenance | None,
+               config: Config) -> tuple[list[dict], dict]:
     """All sample rows of one asset (rest, then chosen keyframes) and a summary for its record."""
     s = config.shard
     sample = sample_surface_points(rig.vertices, rig.faces, rig.weight_indptr, rig.weight_bones, rig.weight_values,
@@ -156,7 +179,7 @@ def add_voxels(rows: list[dict], rig: Rig, chosen: np.ndarray, pose_frames: list
         row["voxels"] = lattice_voxels(mesh, rig.faces, resolution)
 
 
-def mesh_row(asset_id: str, rig: Rig, split: str, provenance: dict) -> dict:
+def mesh_row(asset_id: str, rig: Rig, split: str, provenance: Provenance | None) -> dict:
     return {
         "asset_id": asset_id, "split": split, **provenance_columns(asset_id, provenance),
         "num_vertices": rig.n_vertices, "vertices": rig.vertices,
@@ -171,18 +194,20 @@ def mesh_row(asset_id: str, rig: Rig, split: str, provenance: dict) -> dict:
 
 class ShardStage(Stage):
     name = "shard"
+    Details = ShardDetails
 
     def output_options(self, config: Config) -> dict:
         s = config.shard
         return {"points": s.points, "seed": s.seed, "max_poses": s.max_poses, "min_pose_variation": s.min_pose_variation,
                 "asset_tables": ASSET_TABLE_SUFFIX, "voxels": s.voxels, "schema_version": SCHEMA_VERSION}
 
-    def work_items(self, run: RunDir, config: Config, upstream: Upstream) -> list[WorkItem]:
+    def work_items(self, run: RunDir, config: Config, upstream: Upstream, decided: None) -> list[WorkItem]:
         provenance = provenance_by_asset(run)
+        rigs = upstream.of("extract")
         return [
-            WorkItem(r.asset_id, r.input_hash or "", {"rig": r.output, "split": r.details["split"],
-                                                      "small": bool(r.details.get("small")),
-                                                      "provenance": provenance.get(r.asset_id, {})})
+            WorkItem(r.asset_id, r.input_hash or "", {"rig": rigs[r.asset_id].output, "split": r.details["split"],
+                                                      "small": r.details["small"],
+                                                      "provenance": provenance.get(r.asset_id)})
             for r in upstream.ok()
         ]
 
@@ -196,7 +221,7 @@ class ShardStage(Stage):
         write_asset_table(mesh_path, rows_to_table([mesh], "meshes"), "meshes")
         samples_hash = write_asset_table(samples_path, rows_to_table(rows, "samples"), "samples")
         return Record(item.asset_id, self.name, "ok", output=run.relative(samples_path),
-                      output_hash=samples_hash, details={"split": p["split"], **summary})
+                      output_hash=samples_hash, details=ShardDetails(split=p["split"], **summary))
 
     def finalize(self, run: RunDir, config: Config, upstream: Upstream) -> None:
         filter_records = upstream.records()
@@ -206,11 +231,8 @@ class ShardStage(Stage):
              run.output_path(self.name, r.asset_id, f".mesh{ASSET_TABLE_SUFFIX}"))
             for r in read_stage_records(run, self.name) if r.status == "ok" and r.asset_id in kept
         ]
-        test_assets = sorted(r.asset_id for r in filter_records if r.status == "ok" and r.details.get("split") == "test")
+        test_assets = sorted(r.asset_id for r in filter_records if r.status == "ok" and r.details["split"] == "test")
         test_set = set(test_assets)
-        test_duplicates = sorted(
-            r.asset_id for r in filter_records
-            if (r.reason or "").startswith("duplicate_of:") and r.reason.split(":", 1)[1] in test_set
-        )
+        test_duplicates = sorted(r.asset_id for r in filter_records if r.details["duplicate_of"] in test_set)
         pack_shards(run.shards, assets, config.shard.rows_per_shard,
                     extra_index={"test_assets": test_assets, "test_duplicates": test_duplicates})
