@@ -120,9 +120,10 @@ def test_keyframe_augmentation_on_real_assets(sharded):
         split[s["asset_id"]] = s["split"]
         if s["pose"] == "keyframe":
             poses[s["asset_id"]].append(s)
-    kept = {r.asset_id: r for r in read_stage_records(sharded, "filter") if r.status == "ok"}
-    for asset_id, record in kept.items():
-        rig = read_rig(sharded.absolute(record.output))
+    kept = {r.asset_id for r in read_stage_records(sharded, "filter") if r.status == "ok"}
+    rigs = {r.asset_id: r.output for r in read_stage_records(sharded, "extract")}  # filter writes no file
+    for asset_id in kept:
+        rig = read_rig(sharded.absolute(rigs[asset_id]))
         if split[asset_id] == "test" or rig.n_poses == 0:
             assert not poses[asset_id]
         else:

@@ -49,7 +49,7 @@ from pathlib import Path
 from anymate_data.config import Config
 from anymate_data.errors import UserError
 from anymate_data.run.layout import RunDir
-from anymate_data.run.records import Record
+from anymate_data.run.records import Record, details_from_dict
 from anymate_data.run.tasks import WorkItem
 from anymate_data.run.engine import Stage, Upstream
 from anymate_data.run.provenance import provenance_by_asset
@@ -207,8 +207,8 @@ class FilterStage(Stage):
     def process(self, item: WorkItem, run: RunDir, config: Config, resources) -> Record:
         decision = dict(item.payload["decision"])
         status, reason = decision.pop("status"), decision.pop("reason")
-        return Record(item.asset_id, self.name, status, reason=reason,
-                      details=FilterDetails(measured=item.payload["measured"], **decision))
+        details = details_from_dict(FilterDetails, {"measured": item.payload["measured"], **decision})
+        return Record(item.asset_id, self.name, status, reason=reason, details=details)
 
 
 def measured_of(measures: dict) -> dict:
