@@ -15,8 +15,9 @@ from anymate_data.stages.filter import FilterStage
 from anymate_data.stages.ingest import IngestStage
 from anymate_data.stages.measure import MeasureStage
 from anymate_data.stages.shard import ShardStage
+from anymate_data.stages.synth import SynthStage
 
-STAGES = (FetchStage, IngestStage, ExtractStage, MeasureStage, FilterStage, ShardStage)
+STAGES = (FetchStage, IngestStage, ExtractStage, MeasureStage, FilterStage, ShardStage, SynthStage)
 RECORDS_MD = Path(__file__).resolve().parents[1] / "docs" / "RECORDS.md"
 
 

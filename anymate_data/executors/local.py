@@ -15,7 +15,7 @@ import multiprocessing.util
 import signal
 from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, as_completed, wait
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, as_completed, wait
 from concurrent.futures.process import BrokenProcessPool
 
 from tqdm import tqdm
@@ -129,3 +129,12 @@ def ordered_map(function: Callable, jobs: Iterable, workers: int) -> Iterator:
                 yield pending.popleft().result()
         while pending:
             yield pending.popleft().result()
+
+
+def in_background(function: Callable, *args) -> Future:
+    """``function(*args)`` on a thread of its own, started now (e.g. a slow import that can overlap
+    the work the caller hands to `ordered_map`); its result is the future's."""
+    threads = ThreadPoolExecutor(max_workers=1)
+    future = threads.submit(function, *args)
+    threads.shutdown(wait=False)
+    return future

@@ -27,7 +27,6 @@ import json
 import os
 import sys
 from collections import Counter
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -193,7 +192,7 @@ def export_anymate(run_root: Path, out: Path, split: str = "all", chunk_records:
     if chunk_records < 1:
         raise UserError("export: --chunk-size must be at least 1")
     from anymate_data.config import config_from_dict
-    from anymate_data.executors.local import ordered_map
+    from anymate_data.executors.local import in_background, ordered_map
     from anymate_data.run.layout import RunDir
 
     run = RunDir(Path(run_root))
@@ -206,29 +205,28 @@ def export_anymate(run_root: Path, out: Path, split: str = "all", chunk_records:
     written: dict[str, int] = {}
     left_out: Counter = Counter()
     files: list[str] = []
-    # torch takes seconds to import: it loads here while the workers build the first records.
-    with ThreadPoolExecutor(max_workers=1) as loader:
-        torch = loader.submit(importlib.import_module, "torch")
-        for part in ("train", "test") if split == "all" else (split,):
-            jobs = (GroupJob(str(run.root), stored.shard, samples, group, meshes, part == "test")
-                    for samples, group, meshes in _row_groups(run, part))
-            records, chunk = [], 0
-            written[part] = 0
-            for results in ordered_map(group_records, jobs, workers):
-                for record, reason in results:
-                    if record is None:
-                        left_out[reason] += 1
-                        continue
-                    records.append(record)
-                    if part == "train" and len(records) == chunk_records:
-                        files.append(_save(torch.result(), records, out / f"Anymate_train_{chunk}.pt"))
-                        written[part] += len(records)
-                        records, chunk = [], chunk + 1
-            if part == "test":
-                files.append(_save(torch.result(), records, out / "Anymate_test.pt"))
-            elif records or chunk == 0:
-                files.append(_save(torch.result(), records, out / f"Anymate_train_{chunk}.pt"))
-            written[part] += len(records)
+    # torch takes seconds to import: it loads while the workers build the first records.
+    torch = in_background(importlib.import_module, "torch")
+    for part in ("train", "test") if split == "all" else (split,):
+        jobs = (GroupJob(str(run.root), stored.shard, samples, group, meshes, part == "test")
+                for samples, group, meshes in _row_groups(run, part))
+        records, chunk = [], 0
+        written[part] = 0
+        for results in ordered_map(group_records, jobs, workers):
+            for record, reason in results:
+                if record is None:
+                    left_out[reason] += 1
+                    continue
+                records.append(record)
+                if part == "train" and len(records) == chunk_records:
+                    files.append(_save(torch.result(), records, out / f"Anymate_train_{chunk}.pt"))
+                    written[part] += len(records)
+                    records, chunk = [], chunk + 1
+        if part == "test":
+            files.append(_save(torch.result(), records, out / "Anymate_test.pt"))
+        elif records or chunk == 0:
+            files.append(_save(torch.result(), records, out / f"Anymate_train_{chunk}.pt"))
+        written[part] += len(records)
     result = ExportResult(str(out), written, dict(left_out), files)
     (out / "export.json").write_text(json.dumps(dataclasses.asdict(result), indent=2, sort_keys=True))
     return result

@@ -9,6 +9,11 @@ completion markers, retries after a crash and executors are those of every stage
 `OUT/synth_manifest.json` from the records: every asset with its spec's hash (the spec itself is
 `plan_assets` of the same arguments), the files written and the counts a correct extractor must find.
 
+Record details (`SynthStage.Details`): `files`, the files written (the main file first), and `expected`,
+what a correct extractor finds in them (`Expected`, from anymate_data/synth/expected.py): `format`,
+`plant`, `vertices`, `triangles`, `bones`, `deform_bones`, `unweighted_vertices`, `max_influences`,
+`actions`, `action_names`, `keyframes_per_action`.
+
 A rerun or a larger `--count` builds only what is missing. A build that failed is tried again by the
 next call, and so is one whose files are gone: either gets a fresh input hash (a spec is ours to build,
 so its failure is not an asset's final outcome). A seed gives the same bytes in every build: the
@@ -18,6 +23,7 @@ object ids and order follow.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import json
@@ -29,13 +35,20 @@ from anymate_data.hashing import sha256_file
 from anymate_data.run.atomic import atomic_write_json
 from anymate_data.run.engine import Stage, Upstream, read_stage_records, run_stage
 from anymate_data.run.layout import RunDir
-from anymate_data.run.records import Record
+from anymate_data.run.records import Record, details_from_dict
 from anymate_data.run.tasks import WorkItem
+from anymate_data.synth.expected import Expected
 
 MANIFEST = "synth_manifest.json"
 #: The engine's run directory inside the output folder.
 ENGINE_DIR = ".run"
 SYNTH_TIMEOUT_S = 300.0
+
+
+@dataclasses.dataclass(frozen=True)
+class SynthDetails:
+    files: list[str] = dataclasses.field(default_factory=list)
+    expected: Expected | None = None
 
 
 def spec_hash(spec: dict) -> str:
@@ -44,6 +57,7 @@ def spec_hash(spec: dict) -> str:
 
 class SynthStage(Stage):
     name = "synth"
+    Details = SynthDetails
     waits_on_workers = True  # the work is in Blender processes; threads here only supervise them
 
     def __init__(self, out: Path, count: int, seed: int, formats: tuple[str, ...], plants: dict[str, int]):
@@ -57,7 +71,7 @@ class SynthStage(Stage):
         return [s.to_dict() for s in plan_assets(self.count, self.seed, formats=self.formats,
                                                  plants=self.plants or None)]
 
-    def work_items(self, run: RunDir, config: Config, upstream: Upstream) -> list[WorkItem]:
+    def work_items(self, run: RunDir, config: Config, upstream: Upstream, decided: None) -> list[WorkItem]:
         previous = {r.asset_id: r for r in read_stage_records(run, self.name)}
         return [WorkItem(spec["name"], self.input_hash(spec, previous.get(spec["name"])), {"spec": spec})
                 for spec in self.specs]
@@ -89,7 +103,8 @@ class SynthStage(Stage):
                           seconds=job.seconds, log=job.log_tail or None)
         files = job.result["files"]
         return Record(item.asset_id, self.name, "ok", output_hash=sha256_file(self.out / files[0]),
-                      seconds=job.seconds, details={"files": files, "expected": job.result.get("expected", {})})
+                      seconds=job.seconds,
+                      details=details_from_dict(SynthDetails, {"files": files, "expected": job.result.get("expected")}))
 
     def finalize(self, run: RunDir, config: Config, upstream: Upstream) -> None:
         records = {r.asset_id: r for r in read_stage_records(run, self.name)}
