@@ -87,7 +87,9 @@ class FilterSection:
     # Triage: more than this fraction of bones with (near) zero length.
     max_zero_length_fraction: float = 0.5
     drop_lbs_mismatch: bool = True
-    # Near-duplicate skeletons: symmetric Chamfer distance between normalized joint sets.
+    # Near-duplicate skeletons: symmetric Chamfer distance between normalized joint sets, in units of
+    # their bbox diagonal. Joints of real skeletons sit >= ~0.03 apart at this scale, so 0.02 accepts
+    # re-exports and small edits, not different rigs.
     duplicate_threshold: float = 0.02
     # Split: fraction of test assets by id hash (the paper's 5.6K of 230K); optional fixed test ids.
     test_fraction: float = 0.024

@@ -88,7 +88,10 @@ def per_asset_figures(sizes: Sizes) -> dict:
 
 
 def dedupe_figures(sizes: Sizes) -> dict:
+    from anymate_data.config import FilterSection
     from anymate_data.geometry.dedupe import find_near_duplicates, synthetic_fingerprints
+
+    threshold = FilterSection().duplicate_threshold
 
     count = sizes.pick(100_000, 20_000)
     repeats = sizes.pick(3, 1)
@@ -97,10 +100,10 @@ def dedupe_figures(sizes: Sizes) -> dict:
     seconds, duplicates = [], None
     for _ in range(repeats):
         started = time.perf_counter()
-        duplicates = find_near_duplicates(ids, fingerprints)
+        duplicates = find_near_duplicates(ids, fingerprints, threshold)
         seconds.append(time.perf_counter() - started)
     tracemalloc.start()
-    find_near_duplicates(ids, fingerprints)
+    find_near_duplicates(ids, fingerprints, threshold)
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
 
@@ -109,10 +112,10 @@ def dedupe_figures(sizes: Sizes) -> dict:
     ours_s, naive_s, agree = [], [], True
     for _ in range(repeats):
         started = time.perf_counter()
-        ours_map = find_near_duplicates(ids_s, fingerprints_s)
+        ours_map = find_near_duplicates(ids_s, fingerprints_s, threshold)
         ours_s.append(time.perf_counter() - started)
         started = time.perf_counter()
-        naive_map = find_near_duplicates(ids_s, fingerprints_s, radius_factor=None)
+        naive_map = find_near_duplicates(ids_s, fingerprints_s, threshold, radius_factor=None)
         naive_s.append(time.perf_counter() - started)
         agree = agree and ours_map == naive_map
     return {

@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
+from anymate_data.config import FilterSection
 from anymate_data.geometry import dedupe
 
-THRESHOLD = dedupe.NEAR_DUPLICATE_THRESHOLD
+THRESHOLD = FilterSection().duplicate_threshold
 
 
 def random_skeleton(rng, n_bones=24):
@@ -77,7 +78,7 @@ def test_jitter_below_threshold_clusters_and_above_does_not():
     for radius_factor in (dedupe.DESCRIPTOR_RADIUS_FACTOR, None):
         found = dedupe.find_near_duplicates(
             ["a", "b", "c"], [base, small, large], radius_factor=radius_factor
-        )
+        , threshold=THRESHOLD)
         assert found == {"b": "a"}
 
 
@@ -90,7 +91,7 @@ def test_decision_is_exactly_chamfer_below_threshold():
     ]
     for copy in copies:
         distance = dedupe.chamfer_distance(base.points, copy.points)
-        found = dedupe.find_near_duplicates(["a", "b"], [base, copy], radius_factor=None)
+        found = dedupe.find_near_duplicates(["a", "b"], [base, copy], radius_factor=None, threshold=THRESHOLD)
         assert (found == {"b": "a"}) == (distance <= THRESHOLD)
 
 
@@ -118,22 +119,22 @@ def test_clusters_are_transitive_with_the_smallest_id_as_representative():
     d12 = dedupe.chamfer_distance(chain[1].points, chain[2].points)
     d02 = dedupe.chamfer_distance(chain[0].points, chain[2].points)
     assert d01 <= THRESHOLD and d12 <= THRESHOLD and d02 > THRESHOLD  # only the chain joins a and c
-    found = dedupe.find_near_duplicates(["m", "z", "b"], chain)
+    found = dedupe.find_near_duplicates(["m", "z", "b"], chain, threshold=THRESHOLD)
     assert found == {"m": "b", "z": "b"}
-    with_priority = dedupe.find_near_duplicates(["m", "z", "b"], chain, priority={"m": 2, "z": 0, "b": 1})
+    with_priority = dedupe.find_near_duplicates(["m", "z", "b"], chain, priority={"m": 2, "z": 0, "b": 1}, threshold=THRESHOLD)
     assert with_priority == {"m": "z", "b": "z"}
 
 
 def test_result_does_not_depend_on_input_order():
     ids, fps = dedupe.synthetic_fingerprints(600, seed=5, n_topologies=6, duplicate_fraction=0.3)
-    reference = dedupe.find_near_duplicates(ids, fps)
+    reference = dedupe.find_near_duplicates(ids, fps, threshold=THRESHOLD)
     assert 100 < len(reference) < 250
     order = np.random.default_rng(6).permutation(len(ids))
-    shuffled = dedupe.find_near_duplicates([ids[i] for i in order], [fps[i] for i in order])
+    shuffled = dedupe.find_near_duplicates([ids[i] for i in order], [fps[i] for i in order], threshold=THRESHOLD)
     assert shuffled == reference
     assert all(reference[d] < d for d in reference)  # the smallest id represents its cluster
     # The descriptor pre-index finds every duplicate the all-pairs comparison finds.
-    assert dedupe.find_near_duplicates(ids, fps, radius_factor=None) == reference
+    assert dedupe.find_near_duplicates(ids, fps, radius_factor=None, threshold=THRESHOLD) == reference
 
 
 def test_exact_duplicate_groups_are_transitive_over_keys():
@@ -150,7 +151,7 @@ def test_exact_duplicate_groups_are_transitive_over_keys():
         "d": "c",
     }
     with pytest.raises(ValueError):
-        dedupe.find_near_duplicates(["a", "a"], [None, None])
+        dedupe.find_near_duplicates(["a", "a"], [None, None], threshold=THRESHOLD)
 
 
 def test_merge_duplicate_maps_unions_clusters():

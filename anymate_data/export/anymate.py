@@ -301,9 +301,8 @@ class PosedMeshes:
         vertices = np.asarray(mesh["vertices"], dtype=np.float64)
         if row["pose"] == "rest":
             return vertices
-        from anymate_data.geometry.poses import normalize_to_unit_box
+        from anymate_data.geometry.poses import SampledCorners, normalize_to_unit_box, posed_surfaces
         from anymate_data.geometry.skinning import linear_blend_skinning
-        from anymate_data.stages.shard import SampledCorners, posed_surfaces
 
         rig, sample = self._rig_and_sample(row["asset_id"])
         names = [str(name) for name in rig.action_names]

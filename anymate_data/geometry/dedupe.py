@@ -23,7 +23,8 @@ Near duplicates (`find_near_duplicates`) go through three stages:
    bucket).
 3. **Verify** candidates by the symmetric Chamfer distance between normalized joint sets,
    ``0.5 * (mean_a min_b |a - b| + mean_b min_a |a - b|)`` (Euclidean, not squared, so the threshold is a
-   length: `NEAR_DUPLICATE_THRESHOLD` = 0.02 of the joint set's bounding-box diagonal), batched in numpy.
+   length in units of the joint set's bounding-box diagonal: filter passes `filter.duplicate_threshold`),
+   batched in numpy.
 
 Accepted pairs are joined transitively (connected components = union-find; single linkage, so a chain
 of near duplicates is one cluster). Each cluster's representative is the member with the smallest
@@ -57,10 +58,6 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-#: Chamfer distance (in units of the normalized joint set's bbox diagonal) under which two skeletons of
-#: the same topology are near duplicates. Joints of real skeletons sit >= ~0.03 apart at this scale, so
-#: 0.02 accepts re-exports and small edits, not different rigs.
-NEAR_DUPLICATE_THRESHOLD = 0.02
 #: Descriptor search radius (Chebyshev) as a multiple of the threshold (see the module docstring).
 DESCRIPTOR_RADIUS_FACTOR = 1.5
 #: Order statistics of the sorted x, y, z and |p| profiles that make up the descriptor (4 x 5 numbers).
@@ -321,7 +318,7 @@ def _verify_pairs(
 def find_near_duplicates(
     ids: Sequence[str],
     fingerprints: Sequence[Fingerprint],
-    threshold: float = NEAR_DUPLICATE_THRESHOLD,
+    threshold: float,
     priority: Mapping[str, Any] | None = None,
     radius_factor: float | None = DESCRIPTOR_RADIUS_FACTOR,
 ) -> dict[str, str]:

@@ -5,11 +5,20 @@ heads after removing each pose's centroid, so a pose that only moves the whole c
 cycle's translation) does not count as different. Selection is farthest-point: start from the rest
 pose, repeatedly take the keyframe farthest from everything chosen so far, and stop at `max_count` or
 when the farthest is closer than `min_variation` (in the normalized [-1, 1] space).
+
+A keyframe sample reuses the rest sample's points: `posed_surfaces` moves them, and their faces' normals,
+with the mesh that the pose's skinning matrices deform (`SampledCorners`: only the vertices under the
+sampled faces are posed).
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
+
+from anymate_data.geometry.sampling import cross_rows
+from anymate_data.geometry.skinning import linear_blend_skinning
 
 
 def transform_points(matrices: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -61,3 +70,43 @@ def normalize_to_unit_box(points: np.ndarray) -> tuple[np.ndarray, float]:
     center = (low + high) / 2.0
     half = float(np.max(high - low) / 2.0)
     return center, (1.0 / half if half > 0 else 1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class SampledCorners:
+    """The vertices under a sample's faces, with their weights (CSR): posing only these is enough."""
+
+    vertices: np.ndarray  # (U, 3)
+    weight_indptr: np.ndarray  # (U + 1,)
+    weight_bones: np.ndarray
+    weight_values: np.ndarray
+    corners: np.ndarray  # (N, 3) index into `vertices` of each point's face corners
+
+    @classmethod
+    def of(cls, mesh, face_index: np.ndarray) -> "SampledCorners":
+        """mesh: what has `vertices`, `faces` and CSR weights (`weight_indptr`, `weight_bones`,
+        `weight_values`), e.g. a `Rig`; face_index: (N,) the face of each sample point."""
+        used, corners = np.unique(mesh.faces[face_index], return_inverse=True)
+        counts = np.diff(mesh.weight_indptr)[used]
+        indptr = np.zeros(used.size + 1, dtype=np.int64)
+        np.cumsum(counts, out=indptr[1:])
+        entries = np.repeat(mesh.weight_indptr[used] - indptr[:-1], counts) + np.arange(indptr[-1])
+        return cls(mesh.vertices[used], indptr, mesh.weight_bones[entries], mesh.weight_values[entries],
+                   corners.reshape(-1, 3))
+
+
+def posed_surfaces(corners: SampledCorners, matrices: np.ndarray, sample) -> tuple[np.ndarray, np.ndarray]:
+    """The rest sample's surface points and face normals on the mesh posed by each of `matrices`
+    (K, B, 4, 4): two (K, N, 3) float64 arrays."""
+    n_poses = matrices.shape[0]
+    posed = linear_blend_skinning(corners.vertices, corners.weight_indptr, corners.weight_bones,
+                                  corners.weight_values, matrices)  # (K, U, 3)
+    p0, p1, p2 = (posed[:, corners.corners[:, k]].reshape(-1, 3) for k in range(3))  # (K * N, 3)
+    bary = np.tile(sample.barycentric.astype(np.float64), (n_poses, 1))
+    points = bary[:, 0, None] * p0 + bary[:, 1, None] * p1 + bary[:, 2, None] * p2
+    normals = cross_rows(p1 - p0, p2 - p0)
+    length = np.sqrt(np.einsum("ij,ij->i", normals, normals))[:, None]
+    # A face collapsed by the pose has no normal of its own: keep the rest normal there.
+    rest = np.tile(sample.normals, (n_poses, 1))
+    normals = np.where(length > 0, normals / np.where(length > 0, length, 1.0), rest)
+    return points.reshape(n_poses, -1, 3), normals.reshape(n_poses, -1, 3)

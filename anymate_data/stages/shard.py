@@ -30,8 +30,9 @@ import numpy as np
 
 from anymate_data.config import Config
 from anymate_data.geometry.joints import joints_and_connectivity
-from anymate_data.geometry.poses import normalize_to_unit_box, posed_bones, select_keyframes
-from anymate_data.geometry.sampling import asset_seed, cross_rows, sample_surface_points
+from anymate_data.geometry.poses import (SampledCorners, normalize_to_unit_box, posed_bones, posed_surfaces,
+                                         select_keyframes)
+from anymate_data.geometry.sampling import asset_seed, sample_surface_points
 from anymate_data.geometry.skinning import linear_blend_skinning
 from anymate_data.geometry.tails import repair_tails
 from anymate_data.rig import Rig, read_rig
@@ -89,44 +90,6 @@ def sample_row(asset_id: str, sample_id: str, pose: tuple[str | None, float | No
         "tails_moved": int(repaired.summary["tails_moved"]), "bones_added": int(repaired.summary["bones_added"]),
         "voxels": None,
     }
-
-
-@dataclasses.dataclass(frozen=True)
-class SampledCorners:
-    """The vertices under a sample's faces, with their weights (CSR): posing only these is enough."""
-
-    vertices: np.ndarray  # (U, 3)
-    weight_indptr: np.ndarray  # (U + 1,)
-    weight_bones: np.ndarray
-    weight_values: np.ndarray
-    corners: np.ndarray  # (N, 3) index into `vertices` of each point's face corners
-
-    @classmethod
-    def of(cls, rig: Rig, face_index: np.ndarray) -> "SampledCorners":
-        used, corners = np.unique(rig.faces[face_index], return_inverse=True)
-        counts = np.diff(rig.weight_indptr)[used]
-        indptr = np.zeros(used.size + 1, dtype=np.int64)
-        np.cumsum(counts, out=indptr[1:])
-        entries = np.repeat(rig.weight_indptr[used] - indptr[:-1], counts) + np.arange(indptr[-1])
-        return cls(rig.vertices[used], indptr, rig.weight_bones[entries], rig.weight_values[entries],
-                   corners.reshape(-1, 3))
-
-
-def posed_surfaces(corners: SampledCorners, matrices: np.ndarray, sample) -> tuple[np.ndarray, np.ndarray]:
-    """The rest sample's surface points and face normals on the mesh posed by each of `matrices`
-    (K, B, 4, 4): two (K, N, 3) float64 arrays."""
-    n_poses = matrices.shape[0]
-    posed = linear_blend_skinning(corners.vertices, corners.weight_indptr, corners.weight_bones,
-                                  corners.weight_values, matrices)  # (K, U, 3)
-    p0, p1, p2 = (posed[:, corners.corners[:, k]].reshape(-1, 3) for k in range(3))  # (K * N, 3)
-    bary = np.tile(sample.barycentric.astype(np.float64), (n_poses, 1))
-    points = bary[:, 0, None] * p0 + bary[:, 1, None] * p1 + bary[:, 2, None] * p2
-    normals = cross_rows(p1 - p0, p2 - p0)
-    length = np.sqrt(np.einsum("ij,ij->i", normals, normals))[:, None]
-    # A face collapsed by the pose has no normal of its own: keep the rest normal there.
-    rest = np.tile(sample.normals, (n_poses, 1))
-    normals = np.where(length > 0, normals / np.where(length > 0, length, 1.0), rest)
-    return points.reshape(n_poses, -1, 3), normals.reshape(n_poses, -1, 3)
 
 
 def asset_rows(asset_id: str, rig: Rig, split: str, small: bool, provenance: Provenance | None,
