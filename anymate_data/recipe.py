@@ -38,9 +38,15 @@ def run_all(run: RunDir, config: Config, force: bool = False, quiet: bool = Fals
         stages.append(dataclasses.asdict(result))
         say(result.line())
 
+    redo_ingest = [force]  # the first ingest of the recipe starts the stage afresh; later ones add to it
+
+    def ingest(paths: list[str], source: str, license: str) -> None:
+        done(run_stage(IngestStage(paths, source, license), run, config, force=redo_ingest[0], quiet=quiet))
+        redo_ingest[0] = False
+
     fetch = config.fetch
     if fetch.mirror or fetch.annotations or fetch.id_list:
-        done(fetch_sources(run, config, quiet=quiet, downloader_bars=downloader_bars).stage)
+        done(fetch_sources(run, config, force=force, quiet=quiet, downloader_bars=downloader_bars).stage)
     synth = config.sources.synth
     if synth.count:
         from anymate_data.stages.synth import make_assets
@@ -49,9 +55,9 @@ def run_all(run: RunDir, config: Config, force: bool = False, quiet: bool = Fals
         summary = make_assets(folder, count=synth.count, seed=synth.seed, formats=tuple(synth.formats),
                               plants=dict(synth.plants), config=config, quiet=quiet)
         say(f"synth: {summary['written']} assets in {folder}")
-        done(run_stage(IngestStage([str(folder)], synth.source, synth.license), run, config, quiet=quiet))
+        ingest([str(folder)], synth.source, synth.license)
     for entry in config.sources.ingest:
-        done(run_stage(IngestStage([entry.path], entry.source, entry.license), run, config, quiet=quiet))
+        ingest([entry.path], entry.source, entry.license)
     for stage in (ExtractStage(), MeasureStage(), FilterStage(), ShardStage()):
         done(run_stage(stage, run, config, force=force, quiet=quiet))
     validation = validate_shards(run.shards)

@@ -10,6 +10,8 @@ from typer.testing import CliRunner
 
 from anymate_data import __version__
 from anymate_data.cli.app import app, main
+from anymate_data.run.engine import read_stage_records
+from anymate_data.run.layout import RunDir
 from conftest import cli
 
 COMMANDS = ("fetch", "ingest", "extract", "filter", "shard", "run", "validate", "stats", "status", "ls", "synth",
@@ -197,3 +199,23 @@ def test_run_and_stats_print_one_json_object(tmp_path):
     assert json.loads(cli("stats", str(run), "--json").stdout) == {"report": summary["report"]}
     (row,) = json.loads(cli("ls", str(run), "--json").stdout)
     assert (row["file"], row["source"], row["stage"], row["status"]) == ("a.fbx", "studio", "extract", "failed")
+
+
+@pytest.mark.blender
+def test_run_force_redoes_every_stage_and_keeps_every_source(tmp_path):
+    for name in ("lib1", "lib2"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / f"{name}.fbx").write_bytes(name.encode())  # distinct files; they fail to import
+    recipe = tmp_path / "r.toml"
+    recipe.write_text('[run]\nworkers = 1\n' + "".join(
+        f'[[sources.ingest]]\npath = "{name}"\nsource = "{name}"\n' for name in ("lib1", "lib2")))
+    run = tmp_path / "run"
+    first = json.loads(cli("run", str(run), "--config", str(recipe), "--json").stdout)
+    before = {r.asset_id: r.started_at for r in read_stage_records(RunDir(run), "ingest")}
+    again = json.loads(cli("run", str(run), "--config", str(recipe), "--json", "--force").stdout)
+    after = {r.asset_id: r.started_at for r in read_stage_records(RunDir(run), "ingest")}
+    assert len(before) == 2 and after.keys() == before.keys()  # the second source did not wipe the first
+    assert all(after[a] > before[a] for a in before)  # both registered afresh
+    assert [s["counts"] for s in again["stages"]] == [s["counts"] for s in first["stages"]]
+    # The second source's ingest finds the first's task done in this run: every other stage redid all.
+    assert all(s["tasks_run"] == s["tasks"] for s in again["stages"][2:])
