@@ -90,7 +90,7 @@ def test_sphere_with_a_hole_is_the_closed_value_minus_the_hole():
     np.testing.assert_allclose(w_open + w_cap, np.r_[np.ones(100), np.zeros(100)], atol=1e-9)  # additivity
     assert np.all(w_open[:100] > 0.9) and np.all(w_open[:100] < 1.0)  # still clearly inside
     assert np.all(np.abs(w_open[100:]) < 0.1)  # still clearly outside
-    assert inside.skeleton_outside_ratio([[0, 0, -0.5]], [[0, 0, 0.5]], vertices, faces[~hole]) == 0.0
+    assert inside.skeleton_outside_ratio([[0, 0, -0.5]], [[0, 0, 0.5]], vertices, faces[~hole], per_bone=8) == 0.0
 
 
 def test_self_intersecting_boxes_count_each_layer():
@@ -113,7 +113,7 @@ def test_inward_facing_mesh_counts_as_inside():
     flipped = faces[:, ::-1]
     w = inside.winding_numbers_exact([[0, 0, 0]], vertices, flipped)
     np.testing.assert_allclose(w, -1.0, atol=1e-6)
-    assert inside.skeleton_outside_ratio([[0, 0, 0]], [[0, 0, 0.5]], vertices, flipped) == 0.0
+    assert inside.skeleton_outside_ratio([[0, 0, 0]], [[0, 0, 0.5]], vertices, flipped, per_bone=8) == 0.0
 
 
 def test_fast_matches_exact_within_tolerance():
@@ -172,13 +172,13 @@ def test_skeleton_half_outside_has_ratio_one_half():
     vertices, faces = sphere()
     heads = np.array([[0.0, 0.0, -0.5], [0.2, 0.0, 0.0], [0.0, 0.0, 1.5], [2.0, 0.0, 0.0]])
     tails = np.array([[0.0, 0.0, 0.5], [0.2, 0.5, 0.0], [0.0, 0.0, 3.0], [2.0, 1.0, 0.0]])
-    assert inside.skeleton_outside_ratio(heads, tails, vertices, faces) == 0.5
-    assert inside.skeleton_outside_ratio(heads, tails, vertices, faces, exact=True) == 0.5
+    assert inside.skeleton_outside_ratio(heads, tails, vertices, faces, per_bone=8) == 0.5
+    assert inside.skeleton_outside_ratio(heads, tails, vertices, faces, exact=True, per_bone=8) == 0.5
     # One bone crossing the surface: 4 of its 8 samples in, 4 out.
-    assert inside.skeleton_outside_ratio([[0, 0, 0]], [[0, 0, 2]], vertices, faces) == 0.5
+    assert inside.skeleton_outside_ratio([[0, 0, 0]], [[0, 0, 2]], vertices, faces, per_bone=8) == 0.5
 
 
 def test_outside_ratio_of_nothing_is_one():
     vertices, faces = sphere(subdivisions=1)
-    assert inside.skeleton_outside_ratio(np.zeros((0, 3)), np.zeros((0, 3)), vertices, faces) == 1.0
-    assert inside.skeleton_outside_ratio([[0, 0, 0]], [[0, 0, 0.1]], vertices, np.zeros((0, 3), int)) == 1.0
+    assert inside.skeleton_outside_ratio(np.zeros((0, 3)), np.zeros((0, 3)), vertices, faces, per_bone=8) == 1.0
+    assert inside.skeleton_outside_ratio([[0, 0, 0]], [[0, 0, 0.1]], vertices, np.zeros((0, 3), int), per_bone=8) == 1.0

@@ -9,6 +9,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
+from anymate_data.config import FilterSection
 from anymate_data.errors import UserError
 from anymate_data.synth import (
     PLANTS,
@@ -202,6 +203,7 @@ def test_the_filters_own_inside_test_agrees():
             np.asarray(spec.bone_tails)[spec.bone_deform],
             geometry.vertices,
             geometry.triangles(),
+            per_bone=FilterSection().bone_samples,
         )
         if spec.plant == "skeleton_outside":
             assert ratio > 0.7, (spec.name, ratio)

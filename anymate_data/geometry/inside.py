@@ -48,15 +48,13 @@ FAST_WINDING_TOLERANCE = 1e-2
 FAST_QUERY_CHUNK = 256
 #: A mesh with fewer triangles than this is evaluated exactly (tree overhead is not worth it).
 FAST_MIN_FACES = 2048
-#: Sample points per bone for the inside test (both ends included).
-BONE_SAMPLES = 8
 #: Points with |winding number| below this count as outside.
 INSIDE_THRESHOLD = 0.5
 
 _FOUR_PI = 4.0 * np.pi
 
 
-def bone_sample_points(heads: np.ndarray, tails: np.ndarray, per_bone: int = BONE_SAMPLES) -> np.ndarray:
+def bone_sample_points(heads: np.ndarray, tails: np.ndarray, per_bone: int) -> np.ndarray:
     """Evenly spaced points along each bone, both ends included.
 
     Parameters
@@ -374,7 +372,7 @@ def skeleton_outside_ratio(
     tails: np.ndarray,
     vertices: np.ndarray,
     faces: np.ndarray,
-    per_bone: int = BONE_SAMPLES,
+    per_bone: int,
     inside_threshold: float = INSIDE_THRESHOLD,
     exact: bool = False,
 ) -> float:

@@ -31,8 +31,6 @@ import numpy as np
 import scipy.sparse
 from scipy.spatial import cKDTree
 
-#: Points per asset (the paper's 8192).
-SAMPLE_COUNT = 8192
 #: A face with area <= this * (bbox diagonal)^2 is degenerate and never sampled.
 DEGENERATE_AREA_RTOL = 1e-14
 
@@ -198,7 +196,7 @@ def sample_surface_points(
     weight_bones: np.ndarray,
     weight_values: np.ndarray,
     n_bones: int,
-    count: int = SAMPLE_COUNT,
+    count: int,
     seed: int | np.random.SeedSequence | None = 0,
 ) -> SurfaceSample:
     """Sample ``count`` points uniformly by area, with face normals and interpolated weights.
