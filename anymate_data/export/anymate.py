@@ -277,8 +277,9 @@ def group_records(job: GroupJob) -> list[tuple[dict | None, str | None]]:
 
 class PosedMeshes:
     """The asset mesh in a sample row's space: the rest mesh, or for a keyframe sample the mesh posed by
-    the rig's skinning matrices and normalized as shard normalized that sample. The rig and its surface
-    sample are read once per asset."""
+    the rig's skinning matrices and normalized as shard normalized that sample (by the bounding box of
+    the rest sample's points on the posed mesh). The rig and the faces and barycentric coordinates of
+    its sample are read or drawn once per asset."""
 
     def __init__(self, run, shard):
         self.run = run
@@ -286,25 +287,27 @@ class PosedMeshes:
         self._asset = None
 
     def _rig_and_sample(self, asset_id: str):
-        from anymate_data.geometry.sampling import asset_seed, sample_surface_points
+        from anymate_data.geometry.poses import SampledCorners
+        from anymate_data.geometry.sampling import asset_seed, sample_faces
         from anymate_data.rig import read_rig
 
         if self._asset is None or self._asset[0] != asset_id:
             rig = read_rig(self.run.output_path("extract", asset_id, ".npz"))
-            sample = sample_surface_points(rig.vertices, rig.faces, rig.weight_indptr, rig.weight_bones,
-                                           rig.weight_values, rig.n_bones, count=self.shard.points,
-                                           seed=asset_seed(asset_id, self.shard.seed))
-            self._asset = (asset_id, rig, sample)
-        return self._asset[1], self._asset[2]
+            # The draw of shard's sample_surface_points (same generator, same first use of it); only the
+            # points are needed here, not their weights. Its barycentric coordinates are stored as float32.
+            rng = np.random.default_rng(asset_seed(asset_id, self.shard.seed))
+            face_index, barycentric = sample_faces(rig.vertices, rig.faces, self.shard.points, rng)
+            self._asset = (asset_id, rig, SampledCorners.of(rig, face_index), barycentric.astype(np.float32))
+        return self._asset[1:]
 
     def mesh_of(self, row: dict, mesh: dict) -> np.ndarray:
         vertices = np.asarray(mesh["vertices"], dtype=np.float64)
         if row["pose"] == "rest":
             return vertices
-        from anymate_data.geometry.poses import SampledCorners, normalize_to_unit_box, posed_surfaces
+        from anymate_data.geometry.poses import normalize_to_unit_box, posed_points
         from anymate_data.geometry.skinning import linear_blend_skinning
 
-        rig, sample = self._rig_and_sample(row["asset_id"])
+        rig, corners, barycentric = self._rig_and_sample(row["asset_id"])
         names = [str(name) for name in rig.action_names]
         poses = np.flatnonzero((np.asarray(names)[rig.pose_action] == row["pose_action"])
                                & np.isclose(rig.pose_frame, row["pose_frame"]))
@@ -312,8 +315,7 @@ class PosedMeshes:
             raise UserError(f"export: the rig of {row['asset_id']} has no pose {row['sample_id']}; rerun extract "
                             "and shard")
         matrices = rig.pose_matrices[poses]
-        points, _ = posed_surfaces(SampledCorners.of(rig, sample.face_index), matrices, sample)
-        center, scale = normalize_to_unit_box(points[0])
+        center, scale = normalize_to_unit_box(posed_points(corners, matrices, barycentric)[0])
         posed = linear_blend_skinning(rig.vertices, rig.weight_indptr, rig.weight_bones, rig.weight_values,
                                       matrices)[0]
         return (posed - center) * scale

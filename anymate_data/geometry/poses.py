@@ -99,14 +99,30 @@ def posed_surfaces(corners: SampledCorners, matrices: np.ndarray, sample) -> tup
     """The rest sample's surface points and face normals on the mesh posed by each of `matrices`
     (K, B, 4, 4): two (K, N, 3) float64 arrays."""
     n_poses = matrices.shape[0]
-    posed = linear_blend_skinning(corners.vertices, corners.weight_indptr, corners.weight_bones,
-                                  corners.weight_values, matrices)  # (K, U, 3)
-    p0, p1, p2 = (posed[:, corners.corners[:, k]].reshape(-1, 3) for k in range(3))  # (K * N, 3)
-    bary = np.tile(sample.barycentric.astype(np.float64), (n_poses, 1))
-    points = bary[:, 0, None] * p0 + bary[:, 1, None] * p1 + bary[:, 2, None] * p2
+    p0, p1, p2 = _posed_corners(corners, matrices)
+    points = _at_barycentric(sample.barycentric, n_poses, p0, p1, p2)
     normals = cross_rows(p1 - p0, p2 - p0)
     length = np.sqrt(np.einsum("ij,ij->i", normals, normals))[:, None]
     # A face collapsed by the pose has no normal of its own: keep the rest normal there.
     rest = np.tile(sample.normals, (n_poses, 1))
     normals = np.where(length > 0, normals / np.where(length > 0, length, 1.0), rest)
     return points.reshape(n_poses, -1, 3), normals.reshape(n_poses, -1, 3)
+
+
+def posed_points(corners: SampledCorners, matrices: np.ndarray, barycentric: np.ndarray) -> np.ndarray:
+    """`posed_surfaces`'s points alone: (K, N, 3) float64, the points at ``barycentric`` (N, 3) of the
+    sampled faces on each posed mesh."""
+    return _at_barycentric(barycentric, matrices.shape[0], *_posed_corners(corners, matrices)).reshape(
+        matrices.shape[0], -1, 3)
+
+
+def _posed_corners(corners: SampledCorners, matrices: np.ndarray) -> list[np.ndarray]:
+    """The three corners of each sampled face on each posed mesh: three (K * N, 3) arrays."""
+    posed = linear_blend_skinning(corners.vertices, corners.weight_indptr, corners.weight_bones,
+                                  corners.weight_values, matrices)  # (K, U, 3)
+    return [posed[:, corners.corners[:, k]].reshape(-1, 3) for k in range(3)]
+
+
+def _at_barycentric(barycentric: np.ndarray, n_poses: int, p0, p1, p2) -> np.ndarray:
+    bary = np.tile(np.asarray(barycentric).astype(np.float64), (n_poses, 1))
+    return bary[:, 0, None] * p0 + bary[:, 1, None] * p1 + bary[:, 2, None] * p2

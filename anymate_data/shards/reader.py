@@ -62,6 +62,20 @@ def shard_files(shards_dir: Path, table: str = "samples", split: str | None = No
     return sorted((shards_dir / table).glob(pattern))
 
 
+_NUMPY_TYPES = {pa.int8(): np.int8, pa.int16(): np.int16, pa.int32(): np.int32, pa.int64(): np.int64,
+                pa.uint8(): np.uint8, pa.uint16(): np.uint16, pa.uint32(): np.uint32, pa.uint64(): np.uint64,
+                pa.float16(): np.float16, pa.float32(): np.float32, pa.float64(): np.float64}
+
+
+def to_numpy(array: pa.Array) -> np.ndarray:
+    """A numeric Arrow array as numpy, a view of its buffer when it has no nulls. pyarrow's own
+    `to_numpy` imports pandas, which costs each process that reads shards half a second."""
+    dtype = _NUMPY_TYPES.get(array.type)
+    if dtype is None or array.null_count:
+        return array.to_numpy(zero_copy_only=False)
+    return np.frombuffer(array.buffers()[1], dtype=dtype, count=len(array), offset=array.offset * np.dtype(dtype).itemsize)
+
+
 def list_values(column: pa.Array) -> tuple[np.ndarray, np.ndarray]:
     """A list column as (values, offsets): row r is values[offsets[r]:offsets[r + 1]]; values are
     (n, width) for a column of fixed-size vectors, (n,) otherwise. No copy where Arrow allows."""
@@ -70,9 +84,8 @@ def list_values(column: pa.Array) -> tuple[np.ndarray, np.ndarray]:
     values = column.values
     if pa.types.is_fixed_size_list(values.type):
         width = values.type.list_size
-        flat = values.flatten().to_numpy(zero_copy_only=False)
-        return flat.reshape(-1, width), column.offsets.to_numpy()
-    return values.to_numpy(zero_copy_only=False), column.offsets.to_numpy()
+        return to_numpy(values.flatten()).reshape(-1, width), to_numpy(column.offsets)
+    return to_numpy(values), to_numpy(column.offsets)
 
 
 def dense_weights(row: dict) -> np.ndarray:
@@ -111,10 +124,11 @@ def table_rows(table: pa.Table) -> Iterator[dict]:
     for name in table.column_names:
         column = table.column(name).combine_chunks()
         if pa.types.is_list(column.type) and not pa.types.is_string(column.type.value_type):
-            nulls = column.is_null().to_numpy(zero_copy_only=False) if column.null_count else None
+            # as int8: booleans are bit-packed, so `to_numpy` would take pyarrow's path after all
+            nulls = to_numpy(column.is_null().cast(pa.int8())).astype(bool) if column.null_count else None
             lists[name] = (*list_values(column), nulls)
         elif pa.types.is_fixed_size_list(column.type):  # one vector per row (a mesh's center)
-            scalars[name] = list(column.flatten().to_numpy(zero_copy_only=False).reshape(len(column), -1))
+            scalars[name] = list(to_numpy(column.flatten()).reshape(len(column), -1))
         else:
             scalars[name] = column.to_pylist()
     for r in range(table.num_rows):
