@@ -425,8 +425,8 @@ def solid_voxels(
     vertical ray from the point gives by counting the triangles it crosses with their orientation
     (`_crossing_numbers`, one pass over the (triangle, column) pairs for all cells). It changes only
     across M or C, so it is constant on each 6-connected region of the cells neither touches: a cell
-    whose ray is degenerate takes the count of the others of its region, and a region with none, or
-    whose counts disagree, is evaluated directly. Then ``w_M = k - w_C``; C has only as many triangles
+    whose ray is degenerate takes the count of the others of its region (regions are labelled only
+    then, or for an open mesh), and a region with none, or whose counts disagree, is evaluated directly. Then ``w_M = k - w_C``; C has only as many triangles
     as M has boundary edges (none for a closed mesh), and ``|w_C| <= area(C) / (4 pi d^2)`` at distance d
     from C, so only the cells near C need it. The cells C passes through are evaluated directly.
     """
@@ -466,31 +466,35 @@ def solid_voxels(
         cap = _triangles(cap_vertices, cap_faces)
         h = voxel_size(resolution, low, high)
         k, degenerate = _crossing_numbers((np.concatenate([tri, cap]) - low) / h - first, box.shape)
-        labels, n_regions = ndimage.label(free)  # 6-connectivity
-        cells = np.argwhere(free)
-        region = labels[free] - 1  # same (C) order as argwhere
-        k = k[free]
-        known = ~degenerate[cells[:, 0], cells[:, 1]]
-        k_region = np.zeros(n_regions, dtype=np.int64)
-        k_region[region[known]] = k[known]  # any known cell's; checked next
-        counted = np.bincount(region[known], minlength=n_regions)
-        differ = np.bincount(region[known], weights=k[known] != k_region[region[known]], minlength=n_regions)
-        settled = ((counted > 0) & (differ == 0))[region]
-        k = k_region[region]
-        inside = settled & (np.abs(k) >= 1)
-        if cap.shape[0]:
-            # |w_C| < 1/2 farther than sqrt(area(C) / 2 pi) from C: there k alone decides.
-            area = 0.5 * np.linalg.norm(np.cross(cap[:, 1] - cap[:, 0], cap[:, 2] - cap[:, 0]), axis=1).sum()
-            p = points(cells)
-            gap = np.maximum(cap.reshape(-1, 3).min(axis=0) - p, 0) + np.maximum(p - cap.reshape(-1, 3).max(axis=0), 0)
-            near = settled & (np.einsum("ij,ij->i", gap, gap) * 2 * np.pi <= area * (1 + 1e-6))
-            if near.any():
-                cheap = near.sum() * cap.shape[0] <= EXACT_WINDING_PAIRS
-                w = k[near] - winding_numbers(p[near], cap_vertices, cap_faces, exact=exact_winding or cheap)
-                inside[near] = np.abs(w) >= INSIDE_THRESHOLD
-        solid.append(cells[inside])
-        again = cells[~settled]
-        solid.append(again[inside_mesh(again)])
+        if not cap.shape[0] and not degenerate.any():
+            # A closed mesh and no ray that met an edge: k is the winding number of every free cell.
+            box |= free & (k != 0)
+        else:
+            labels, n_regions = ndimage.label(free)  # 6-connectivity
+            cells = np.argwhere(free)
+            region = labels[free] - 1  # same (C) order as argwhere
+            k = k[free]
+            known = ~degenerate[cells[:, 0], cells[:, 1]]
+            k_region = np.zeros(n_regions, dtype=np.int64)
+            k_region[region[known]] = k[known]  # any known cell's; checked next
+            counted = np.bincount(region[known], minlength=n_regions)
+            differ = np.bincount(region[known], weights=k[known] != k_region[region[known]], minlength=n_regions)
+            settled = ((counted > 0) & (differ == 0))[region]
+            k = k_region[region]
+            inside = settled & (np.abs(k) >= 1)
+            if cap.shape[0]:
+                # |w_C| < 1/2 farther than sqrt(area(C) / 2 pi) from C: there k alone decides.
+                area = 0.5 * np.linalg.norm(np.cross(cap[:, 1] - cap[:, 0], cap[:, 2] - cap[:, 0]), axis=1).sum()
+                p = points(cells)
+                gap = np.maximum(cap.reshape(-1, 3).min(axis=0) - p, 0) + np.maximum(p - cap.reshape(-1, 3).max(axis=0), 0)
+                near = settled & (np.einsum("ij,ij->i", gap, gap) * 2 * np.pi <= area * (1 + 1e-6))
+                if near.any():
+                    cheap = near.sum() * cap.shape[0] <= EXACT_WINDING_PAIRS
+                    w = k[near] - winding_numbers(p[near], cap_vertices, cap_faces, exact=exact_winding or cheap)
+                    inside[near] = np.abs(w) >= INSIDE_THRESHOLD
+            solid.append(cells[inside])
+            again = cells[~settled]
+            solid.append(again[inside_mesh(again)])
     solid = np.concatenate(solid)
     box[solid[:, 0], solid[:, 1], solid[:, 2]] = True
     return grid
