@@ -13,6 +13,8 @@ import struct
 import zlib
 from pathlib import Path
 
+import numpy as np
+
 from anymate_data.errors import AssetFailed
 
 FBX_MAGIC = b"Kaydara FBX Binary  \x00\x1a\x00"
@@ -102,14 +104,21 @@ class FbxUnreadable(Exception):
 
 def read_fbx_rig_facts(data: bytes) -> FbxRigFacts:
     """Parse a binary FBX as Blender's parser does (every record, property and array, compressed arrays
-    inflated to their declared size), then read its models, deformers and parent links."""
+    inflated to their declared size), then read its models, deformers and parent links.
+
+    io_scene_fbx's parse_fbx (Blender 4.5) reads a record's properties one by one, inflates an array of
+    encoding 1 and takes any other encoding as raw bytes, which must be exactly the array's length; it
+    requires each record to end where its header says, after its children and an empty closing record,
+    and ignores the header's property byte length. The walk here checks all of that, and more strictly:
+    an encoding other than 0 and 1, or properties that do not end exactly at the property byte length,
+    make the file unreadable (so the tree found from the headers alone is the parser's tree)."""
     if not data.startswith(FBX_MAGIC):
         return FbxRigFacts(unknown="not a binary FBX")
     try:
-        reader, objects, links = _fbx_objects_and_links(data)
+        records, objects, links = _fbx_objects_and_links(data)
         facts = _fbx_rig_facts(objects, links)
         if facts.unknown is None:  # only a file about to be decided pays for inflating its arrays
-            reader.inflate_arrays()
+            _inflate_arrays(data, records.compressed)
     except (FbxUnreadable, struct.error, zlib.error, IndexError) as error:
         return FbxRigFacts(unknown=f"unreadable: {error}")
     return facts
@@ -146,123 +155,256 @@ def _fbx_rig_facts(objects: list[tuple[bytes, int, bytes]], links: list[tuple[in
     return FbxRigFacts(bones=bool(bones))
 
 
-def _fbx_objects_and_links(data: bytes) -> tuple[_FbxReader, list[tuple[bytes, int, bytes]], list[tuple[int, int]]]:
+def _fbx_objects_and_links(data: bytes) -> tuple[_FbxRecords, list[tuple[bytes, int, bytes]], list[tuple[int, int]]]:
+    """(records, objects as (name, id, class), `OO` links as (child, parent)) of a file Blender's parser
+    reads whole. Where its importer would read these otherwise than we do (it takes only the first
+    Objects and Connections, asserts id-name-class types `LSS` on every object, takes a link from any
+    Connections child whose first property, string or raw, is `OO`), the file is FbxUnreadable."""
+    records = _walk_fbx(data)
+    top = np.flatnonzero(records.depth == 0).tolist()
+    top_names = [records.name(index) for index in top]
+    if top_names.count(b"Objects") > 1 or top_names.count(b"Connections") > 1:
+        raise FbxUnreadable("two Objects or Connections records (the importer reads only the first)")
+    objects, links = [], []
+    if b"Objects" in top_names:
+        children = records.children(top[top_names.index(b"Objects")])
+        if ((records.count[children] < 3).any()
+                or (records.codes[:, children].T != np.frombuffer(b"LSS", np.uint8)).any()):
+            raise FbxUnreadable("an object whose id, name and class are not of types L, S, S")
+        objects = list(zip(records.names(children), records.int64(0, children).tolist(),
+                           records.strings(2, children)))
+    if b"Connections" in top_names:
+        children = records.children(top[top_names.index(b"Connections")])
+        if (records.name_length[children] != 1).any() or (records.byte(records.name_at[children]) != ord("C")).any():
+            raise FbxUnreadable("a Connections child that is not a C record")
+        if (records.count[children] < 1).any() or (records.codes[0, children] != ord("S")).any():
+            raise FbxUnreadable("a connection whose type is not a string")
+        # The importer ignores a link whose child and parent are not both 64-bit ids; so does the walk.
+        at = records.value_at[0, children]
+        oo = children[(records.value_size[0, children] == 2) & (records.byte(at) == ord("O"))
+                      & (records.byte(at + 1) == ord("O")) & (records.codes[1, children] == ord("L"))
+                      & (records.codes[2, children] == ord("L"))]
+        links = list(zip(records.int64(1, oo).tolist(), records.int64(2, oo).tolist()))
+    return records, objects, links
+
+
+# A record with more properties than this is left to Blender (real ones have a handful): the walk takes
+# one vectorized step per property position.
+FBX_MAX_PROPERTIES = 256
+# Per property type code: the bytes between the code and the value (S / R: a 4-byte length; arrays:
+# length, encoding, stored bytes; scalars: none; -1: no such type), a scalar's size, an array's element.
+_LENGTH_BYTES = np.full(256, -1, np.int64)
+_SCALAR_BYTES = np.zeros(256, np.int64)
+_ELEMENT_BYTES = np.zeros(256, np.int64)
+for _code, _size in FBX_SCALARS.items():
+    _LENGTH_BYTES[_code[0]], _SCALAR_BYTES[_code[0]] = 0, _size
+for _code in (b"S", b"R"):
+    _LENGTH_BYTES[_code[0]] = 4
+for _code, _size in FBX_ARRAYS.items():
+    _LENGTH_BYTES[_code[0]], _ELEMENT_BYTES[_code[0]] = FBX_ARRAY_HEADER.size, _size
+KEPT_PROPERTIES = 3  # the values read afterwards: an object's id, name and class; a link's type, child, parent
+
+
+@dataclasses.dataclass
+class _FbxRecords:
+    """Every record of a binary FBX that parses whole, in file order: arrays with one entry per record
+    (the first KEPT_PROPERTIES properties: one row per property position; code 0 where there is none)."""
+
+    data: bytes
+    depth: np.ndarray  # (n,) int64: 0 for top-level records
+    name_at: np.ndarray  # (n,) int64
+    name_length: np.ndarray  # (n,) int64
+    count: np.ndarray  # (n,) int64: number of properties
+    codes: np.ndarray  # (KEPT_PROPERTIES, n) uint8: type codes
+    value_at: np.ndarray  # (KEPT_PROPERTIES, n) int64: where the value starts (after a string's length)
+    value_size: np.ndarray  # (KEPT_PROPERTIES, n) int64: the value's bytes
+    compressed: list[tuple[int, int, int]]  # (offset, stored bytes, inflated size) of each compressed array
+
+    def name(self, index: int) -> bytes:
+        start = int(self.name_at[index])
+        return self.data[start:start + int(self.name_length[index])]
+
+    def names(self, indices: np.ndarray) -> list[bytes]:
+        data = self.data
+        return [data[start:start + length]
+                for start, length in zip(self.name_at[indices].tolist(), self.name_length[indices].tolist())]
+
+    def children(self, index: int) -> np.ndarray:
+        """(k,) int64: the records right below the top-level record `index`."""
+        later_top = np.flatnonzero(self.depth[index + 1:] == 0)
+        stop = index + 1 + (later_top[0] if later_top.size else self.depth.size - index - 1)
+        return index + 1 + np.flatnonzero(self.depth[index + 1:stop] == 1)
+
+    def strings(self, position: int, indices: np.ndarray) -> list[bytes]:
+        """The values of the string properties at `position` (0 to KEPT_PROPERTIES - 1) of the records."""
+        data = self.data
+        return [data[start:start + size] for start, size in
+                zip(self.value_at[position, indices].tolist(), self.value_size[position, indices].tolist())]
+
+    def int64(self, position: int, indices: np.ndarray) -> np.ndarray:
+        """(k,) int64: the values of the `L` properties at `position` of the records."""
+        return _gather(self.buffer, self.value_at[position, indices], 8).view("<i8")[:, 0]
+
+    def byte(self, offsets: np.ndarray) -> np.ndarray:
+        return self.buffer[offsets]
+
+    @property
+    def buffer(self) -> np.ndarray:
+        return np.frombuffer(self.data, np.uint8)
+
+
+def _walk_fbx(data: bytes) -> _FbxRecords:
+    """Every record, property and array of the file, checked as Blender's parser reads them and more
+    strictly (FbxUnreadable): first the record tree from the headers alone, then the properties of all
+    records at once, which must end exactly where each header's property byte length says; else the
+    tree found from the headers might not be the one the parser reads."""
     (version,) = struct.unpack_from("<I", data, len(FBX_MAGIC))
     if version < FBX_MIN_VERSION:
         raise FbxUnreadable(f"version {version}")
     header = FBX_RECORD_64 if version >= 7500 else FBX_RECORD_32
-    reader = _FbxReader(data, header)
-    objects, links = [], []
-    offset = len(FBX_MAGIC) + 4
-    for _ in range(FBX_MAX_TOP_LEVEL_RECORDS):
-        record = reader.record(offset)
-        if record is None:
-            return reader, objects, links
-        name, properties, children, offset = record
-        if name == b"Objects":
-            for child, child_properties, _ in children:
-                if len(child_properties) >= 3 and isinstance(child_properties[0], int):
-                    objects.append((child, child_properties[0], child_properties[2]))
-                elif child in (b"Model", b"Deformer"):
-                    raise FbxUnreadable(f"a {child.decode()} without id and class")
-        elif name == b"Connections":
-            for child, child_properties, _ in children:
-                if child == b"C" and child_properties[:1] == [b"OO"] and len(child_properties) >= 3:
-                    links.append((child_properties[1], child_properties[2]))
-    raise FbxUnreadable("too many top-level records")
+    offsets, opens, closes = _record_offsets(data, header)
+    start = np.array(offsets, np.int64)
+    steps = np.bincount(opens, minlength=start.size + 1) - np.bincount(closes, minlength=start.size + 1)
+    depth = np.cumsum(steps)[:-1]
+    if np.count_nonzero(depth == 0) >= FBX_MAX_TOP_LEVEL_RECORDS:
+        raise FbxUnreadable("too many top-level records")
+    buffer = np.frombuffer(data, np.uint8)
+    field = "<u8" if header is FBX_RECORD_64 else "<u4"
+    layout = np.dtype([("end", field), ("count", field), ("bytes", field), ("name", "u1")])
+    fields = _gather(buffer, start, header.size).view(layout)[:, 0]
+    if (fields["count"] > fields["bytes"]).any():  # each property takes at least two bytes
+        raise FbxUnreadable("a record with more properties than property bytes")
+    count = fields["count"].astype(np.int64)
+    if count.size and count.max() > FBX_MAX_PROPERTIES:
+        raise FbxUnreadable("a record with more properties than the pre-screen walks")
+    name_at = start + header.size
+    name_length = fields["name"].astype(np.int64)
+    properties_at = name_at + name_length
+    codes, value_at, value_size, compressed = _read_properties(
+        buffer, properties_at, properties_at + fields["bytes"].astype(np.int64), count)
+    return _FbxRecords(data, depth, name_at, name_length, count, codes, value_at, value_size,
+                       compressed)
 
 
-class _FbxReader:
-    """Records as io_scene_fbx's parse_fbx reads them, with every bound checked (FbxUnreadable)."""
+def _record_offsets(data: bytes, header: struct.Struct) -> tuple[list[int], list[int], list[int]]:
+    """The offset of every record, in file order, following the headers alone: a record's children lie
+    between its properties (their byte length from the header) and an empty closing record, and must
+    fill that span exactly, as the parser requires. The properties are checked afterwards. Also the
+    indices at which a child list opens and closes (the records from there on are one level deeper, or
+    one less): a plain loop, so it only appends an offset per record."""
+    unpack, size = header.unpack_from, header.size
+    sentinel = bytes(size)
+    offsets, opens, closes = [], [], []
+    append = offsets.append
+    outer_limits = []  # the limit of each enclosing child list, innermost last
+    position, limit = len(FBX_MAGIC) + 4, len(data)
+    while True:
+        # A header that crosses `limit` is refused below (its body passes `limit`, or it is an empty
+        # record inside a list); one that crosses the end of the data raises struct.error.
+        end, _, property_bytes, name_length = unpack(data, position)
+        body = position + size + name_length + property_bytes
+        if body != end or end > limit:  # not a plain record without children (most are)
+            if end == 0:
+                if outer_limits:
+                    raise FbxUnreadable(f"an empty record inside a list, at byte {position}")
+                return offsets, opens, closes  # the empty record that closes the top level
+            if end > limit or body > end:
+                raise FbxUnreadable(f"a record at byte {position} does not fit")
+            if body < end - size:  # children: records up to the empty one that closes the list
+                append(position)
+                opens.append(len(offsets))
+                outer_limits.append(limit)
+                position, limit = body, end - size
+                continue
+            if data[body:end] != sentinel:  # no children, but the record that would close them
+                raise FbxUnreadable(f"a record list at byte {position} does not end as it should")
+        append(position)
+        position = end
+        while position == limit and outer_limits:  # the last child of a list: its closing record
+            if data[limit:limit + size] != sentinel:
+                raise FbxUnreadable(f"a record list ending at byte {limit} does not end as it should")
+            closes.append(len(offsets))
+            position, limit = limit + size, outer_limits.pop()
 
-    def __init__(self, data: bytes, header: struct.Struct):
-        self.data, self.header = memoryview(data), header
-        self.sentinel = b"\x00" * header.size
-        self.compressed: list[tuple[memoryview, int]] = []  # (stored bytes, inflated size) of each array
-        self.inflated = 0
 
-    def record(self, offset: int, limit: int | None = None):
-        """(name, properties, children as (name, properties, None), end) of the record at `offset`, or
-        None for the empty record that closes a list. Grandchildren are checked, not kept."""
-        data = self.data
-        limit = len(data) if limit is None else limit
-        if offset + self.header.size > limit:
-            raise FbxUnreadable(f"no record header at byte {offset}")
-        end, n_properties, _, name_length = self.header.unpack_from(data, offset)
-        if end == 0:
-            return None
-        position = offset + self.header.size
-        name = bytes(data[position:position + name_length])
-        position += name_length
-        if end > limit or position > end:
-            raise FbxUnreadable(f"a record at byte {offset} does not fit")
-        properties = []
-        for _ in range(n_properties):
-            value, position = self.property(position, end)
-            properties.append(value)
-        children = []
-        if position < end:
-            stop = end - self.header.size
-            while position < stop:
-                child = self.record(position, stop)
-                if child is None:
-                    raise FbxUnreadable(f"an empty record inside the list at byte {offset}")
-                children.append((child[0], child[1], None))
-                position = child[3]
-            if data[position:position + self.header.size] != self.sentinel or position + self.header.size != end:
-                raise FbxUnreadable(f"a record list at byte {offset} does not end as it should")
-        return name, properties, children, end
-
-    def property(self, position: int, end: int):
-        data = self.data
-        if position >= end:
+def _read_properties(buffer: np.ndarray, start: np.ndarray, stop: np.ndarray, count: np.ndarray):
+    """Parse the properties of all records together, step k reading the k-th property of every record
+    that has one. start, stop, count: (n,) int64 per record: where its properties begin, where the header
+    says they end, how many there are. Returns codes, value_at, value_size (KEPT_PROPERTIES, n) and the
+    compressed arrays. FbxUnreadable: a type code the parser does not know, a property past `stop`, an
+    uncompressed array whose bytes are not its length, an encoding other than 0 (raw) and 1 (zlib: the
+    parser reads any other as raw; we do not guess), more compressed data than we inflate, or properties
+    that end short of `stop`."""
+    # Step k works on a prefix: the records with more than k properties (a radix sort: the counts fit
+    # in 16 bits, FBX_MAX_PROPERTIES).
+    order = np.argsort(-count.astype(np.int16), kind="stable")
+    counts, cursor, limit = count[order], start[order], stop[order]
+    kept = np.zeros((3 * KEPT_PROPERTIES, count.size), np.int64)  # code, value_at, value_size rows, in `order`
+    compressed, inflated = [], 0
+    # The 4-byte little-endian number at every byte offset (a view, no copy): a string's length, an
+    # array's stored size.
+    uint32_at = np.ndarray((buffer.size - 3,), "<u4", buffer, 0, (1,))
+    for step in range(int(counts[0]) if counts.size else 0):
+        active = int(np.count_nonzero(counts > step))
+        at, end = cursor[:active], limit[:active]
+        if (at >= end).any():
             raise FbxUnreadable("a property past its record")
-        code = bytes(data[position:position + 1])
-        position += 1
-        value, stored = None, None
-        if code in FBX_SCALARS:
-            size = FBX_SCALARS[code]
-            if code == b"L":
-                (value,) = struct.unpack_from("<q", data, position)
-        elif code in (b"S", b"R"):
-            (size,) = struct.unpack_from("<I", data, position)
-            position += 4
-        elif code in FBX_ARRAYS:
-            length, encoding, size = FBX_ARRAY_HEADER.unpack_from(data, position)
-            position += FBX_ARRAY_HEADER.size
-            stored = (length * FBX_ARRAYS[code], encoding == 1)
-        else:
-            raise FbxUnreadable(f"a property of unknown type {code!r}")
-        if position + size > end:
+        code = buffer[at]
+        length_bytes = _LENGTH_BYTES[code]
+        if (length_bytes < 0).any():
+            raise FbxUnreadable(f"a property of unknown type {bytes(code[length_bytes < 0][:1])!r}")
+        value_at = at + 1 + length_bytes
+        if (value_at > end).any():
             raise FbxUnreadable("a property past its record")
-        if code == b"S":
-            value = bytes(data[position:position + size])
-        elif stored is not None:
-            self.check_array(data[position:position + size], *stored)
-        return value, position + size
-
-    def check_array(self, stored: memoryview, expected: int, compressed: bool) -> None:
-        """An uncompressed array's bytes must be exactly its length; a compressed one is kept for
-        `inflate_arrays`."""
-        if compressed:
-            self.inflated += expected
-            if self.inflated > FBX_MAX_INFLATED_BYTES:
+        value_size = _SCALAR_BYTES[code]
+        sized = np.flatnonzero(length_bytes)  # strings and arrays: the size is the last 4 length bytes
+        value_size[sized] = uint32_at[value_at[sized] - 4]
+        arrays = sized[length_bytes[sized] == FBX_ARRAY_HEADER.size]
+        if arrays.size:
+            length, encoding = uint32_at[at[arrays] + 1].astype(np.int64), uint32_at[at[arrays] + 5]
+            stored, expected = value_size[arrays], length * _ELEMENT_BYTES[code[arrays]]
+            if ((encoding == 0) & (stored != expected)).any():
+                raise FbxUnreadable("an array whose size is not its length")
+            if (encoding > 1).any():
+                raise FbxUnreadable("an array of unknown encoding")
+            zipped = encoding == 1
+            inflated += int(expected[zipped].sum())
+            if inflated > FBX_MAX_INFLATED_BYTES:
                 raise FbxUnreadable("more compressed array data than the pre-screen inflates")
-            self.compressed.append((stored, expected))
-        elif len(stored) != expected:
-            raise FbxUnreadable("an array whose size is not its length")
+            compressed += zip(value_at[arrays][zipped].tolist(), stored[zipped].tolist(), expected[zipped].tolist())
+        # A property that overruns its record leaves the next one past `end` (refused above) or the
+        # last one ending elsewhere than `stop` (refused below).
+        cursor[:active] = value_at + value_size
+        if step < KEPT_PROPERTIES:
+            kept[step, :active], kept[KEPT_PROPERTIES + step, :active] = code, value_at
+            kept[2 * KEPT_PROPERTIES + step, :active] = value_size
+    if (cursor != limit).any():
+        raise FbxUnreadable("a record whose properties do not end where its header says")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    codes, value_at, value_size = kept[:, rank].reshape(3, KEPT_PROPERTIES, count.size)
+    return codes.astype(np.uint8), value_at, value_size, compressed
 
-    def inflate_arrays(self) -> None:
-        """Every compressed array inflates to exactly its declared size, as the parser requires (in
-        pieces: neither the input's tail nor the output is held whole)."""
-        for stored, expected in self.compressed:
-            inflater, produced = zlib.decompressobj(), 0
-            for start in range(0, len(stored), FBX_INFLATE_CHUNK):
-                pending = stored[start:start + FBX_INFLATE_CHUNK]
-                while pending and not inflater.eof and produced <= expected:
-                    produced += len(inflater.decompress(pending, FBX_INFLATE_CHUNK))
-                    pending = inflater.unconsumed_tail
-                if inflater.eof or produced > expected:
-                    break
-            if not inflater.eof or produced != expected:
-                raise FbxUnreadable("a compressed array that does not inflate to its length")
+
+def _gather(buffer: np.ndarray, positions: np.ndarray, width: int) -> np.ndarray:
+    """(k, width) uint8: the `width` bytes at each position (all within the buffer), for viewing as a type
+    (rows of a sliding window: one copy of `width` bytes per position)."""
+    return np.lib.stride_tricks.sliding_window_view(buffer, width)[positions]
+
+
+def _inflate_arrays(data: bytes, compressed: list[tuple[int, int, int]]) -> None:
+    """Every compressed array inflates to exactly its declared size, as the parser requires (in pieces:
+    neither the input's tail nor the output is held whole)."""
+    view = memoryview(data)
+    for start, stored_bytes, expected in compressed:
+        stored = view[start:start + stored_bytes]
+        inflater, produced = zlib.decompressobj(), 0
+        for chunk in range(0, len(stored), FBX_INFLATE_CHUNK):
+            pending = stored[chunk:chunk + FBX_INFLATE_CHUNK]
+            while pending and not inflater.eof and produced <= expected:
+                produced += len(inflater.decompress(pending, FBX_INFLATE_CHUNK))
+                pending = inflater.unconsumed_tail
+            if inflater.eof or produced > expected:
+                break
+        if not inflater.eof or produced != expected:
+            raise FbxUnreadable("a compressed array that does not inflate to its length")
