@@ -220,37 +220,38 @@ def corruptions(data: bytes):
     (version,) = struct.unpack_from("<I", data, len(FBX_MAGIC))
     header = fbx.FBX_RECORD_64 if version >= 7500 else fbx.FBX_RECORD_32
     width = header.size // 3  # the bytes of each of the three numbers
+
+    def number(record: int, field: int) -> int:  # a header's end (0), property count (1), property bytes (2)
+        at = int(start[record]) + field * width
+        return int.from_bytes(data[at:at + width], "little")
+
+    def with_number(record: int, field: int, value: int) -> bytes:
+        return patch(data, int(start[record]) + field * width, value.to_bytes(width, "little"))
+
     records = fbx._walk_fbx(data)
     start = records.name_at - header.size
-    properties_at = records.name_at + records.name_length
-    top_end = int.from_bytes(data[start[0]:start[0] + width], "little")
+    properties_at = (records.name_at + records.name_length).tolist()
     yield "cut", data[:len(FBX_MAGIC) + 4 + header.size]
-    yield "cut", data[:(start[0] + top_end) // 2]
+    yield "cut", data[:(int(start[0]) + number(0, 0)) // 2]
     yield "cut", data[:int(start[-1]) + 3]
-    leaves = [i for i in range(records.count.size)
-              if records.count[i] and int.from_bytes(data[start[i]:start[i] + width], "little")
-              == records.value_at[0, i] + records.value_size[0, i] and records.count[i] == 1]
+    leaves = [i for i in range(records.count.size)  # one property, no children
+              if records.count[i] == 1 and number(i, 0) == properties_at[i] + number(i, 2)]
     chosen = sorted({*leaves[:: max(1, len(leaves) // 5)], *np.linspace(0, records.count.size - 1, 6).astype(int)})
     for index in chosen:
-        at = int(start[index])
-        end = int.from_bytes(data[at:at + width], "little")
-        yield f"end-1 of record {index}", patch(data, at, (end - 1).to_bytes(width, "little"))
-        length = int.from_bytes(data[at + 2 * width:at + 3 * width], "little")
+        yield f"end-1 of record {index}", with_number(index, 0, number(index, 0) - 1)
         for delta in (1, -1):
-            if length + delta >= 0:
-                yield f"property bytes {delta:+} of record {index}", patch(
-                    data, at + 2 * width, (length + delta).to_bytes(width, "little"))
+            if number(index, 2) + delta >= 0:
+                yield f"property bytes {delta:+} of record {index}", with_number(index, 2, number(index, 2) + delta)
         if records.count[index]:
-            yield f"type of record {index}", patch(data, int(properties_at[index]), b"X")
-    arrays = {}  # a few arrays of each encoding
+            yield f"type of record {index}", patch(data, properties_at[index], b"X")
+    arrays = {}  # a few one-array records of each encoding
     for index in leaves:
-        if bytes([records.codes[0, index]]) in fbx.FBX_ARRAYS:
-            encoding = struct.unpack_from("<I", data, int(properties_at[index]) + 5)[0]
-            arrays.setdefault(encoding, [])
-            if len(arrays[encoding]) < 3:
+        if bytes([data[properties_at[index]]]) in fbx.FBX_ARRAYS:
+            encoding = struct.unpack_from("<I", data, properties_at[index] + 5)[0]
+            if len(arrays.setdefault(encoding, [])) < 3:
                 arrays[encoding].append(index)
     for index in sorted(sum(arrays.values(), [])):
-        at = int(properties_at[index]) + 1  # length, encoding, stored
+        at = properties_at[index] + 1  # length, encoding, stored
         _, encoding, stored = struct.unpack_from("<III", data, at)
         for what, offset, value in (("stored+1", 8, stored + 1), ("stored-1", 8, stored - 1), ("encoding 2", 4, 2)):
             yield f"{what} of array {index} (encoding {encoding})", patch(data, at + offset, struct.pack("<I", value))

@@ -169,21 +169,20 @@ def _fbx_objects_and_links(data: bytes) -> tuple[_FbxRecords, list[tuple[bytes, 
     if b"Objects" in top_names:
         children = records.children(top[top_names.index(b"Objects")])
         if ((records.count[children] < 3).any()
-                or (records.codes[:, children].T != np.frombuffer(b"LSS", np.uint8)).any()):
+                or (records.codes(children).T != np.frombuffer(b"LSS", np.uint8)).any()):
             raise FbxUnreadable("an object whose id, name and class are not of types L, S, S")
         objects = list(zip(records.names(children), records.int64(0, children).tolist(),
                            records.strings(2, children)))
     if b"Connections" in top_names:
         children = records.children(top[top_names.index(b"Connections")])
-        if (records.name_length[children] != 1).any() or (records.byte(records.name_at[children]) != ord("C")).any():
+        if (records.name_length[children] != 1).any() or (records.buffer[records.name_at[children]] != ord("C")).any():
             raise FbxUnreadable("a Connections child that is not a C record")
-        if (records.count[children] < 1).any() or (records.codes[0, children] != ord("S")).any():
+        codes = records.codes(children)  # (read where there are enough properties only)
+        if (records.count[children] < 1).any() or (codes[0] != ord("S")).any():
             raise FbxUnreadable("a connection whose type is not a string")
         # The importer ignores a link whose child and parent are not both 64-bit ids; so does the walk.
-        at = records.value_at[0, children]
-        oo = children[(records.value_size[0, children] == 2) & (records.byte(at) == ord("O"))
-                      & (records.byte(at + 1) == ord("O")) & (records.codes[1, children] == ord("L"))
-                      & (records.codes[2, children] == ord("L"))]
+        linked = children[(records.count[children] >= 3) & (codes[1] == ord("L")) & (codes[2] == ord("L"))]
+        oo = linked[[kind == b"OO" for kind in records.strings(0, linked)]]
         links = list(zip(records.int64(1, oo).tolist(), records.int64(2, oo).tolist()))
     return records, objects, links
 
@@ -208,16 +207,15 @@ KEPT_PROPERTIES = 3  # the values read afterwards: an object's id, name and clas
 @dataclasses.dataclass
 class _FbxRecords:
     """Every record of a binary FBX that parses whole, in file order: arrays with one entry per record
-    (the first KEPT_PROPERTIES properties: one row per property position; code 0 where there is none)."""
+    (where the first KEPT_PROPERTIES properties start: one row per property position, 0 where there is
+    none, so a value is read only where `count` says the property is there)."""
 
     data: bytes
     depth: np.ndarray  # (n,) int64: 0 for top-level records
     name_at: np.ndarray  # (n,) int64
     name_length: np.ndarray  # (n,) int64
     count: np.ndarray  # (n,) int64: number of properties
-    codes: np.ndarray  # (KEPT_PROPERTIES, n) uint8: type codes
-    value_at: np.ndarray  # (KEPT_PROPERTIES, n) int64: where the value starts (after a string's length)
-    value_size: np.ndarray  # (KEPT_PROPERTIES, n) int64: the value's bytes
+    property_at: np.ndarray  # (KEPT_PROPERTIES, n) int64: the offset of each property's type code
     compressed: list[tuple[int, int, int]]  # (offset, stored bytes, inflated size) of each compressed array
 
     def name(self, index: int) -> bytes:
@@ -235,18 +233,19 @@ class _FbxRecords:
         stop = index + 1 + (later_top[0] if later_top.size else self.depth.size - index - 1)
         return index + 1 + np.flatnonzero(self.depth[index + 1:stop] == 1)
 
+    def codes(self, indices: np.ndarray) -> np.ndarray:
+        """(KEPT_PROPERTIES, k) uint8: the type codes of the records' first properties."""
+        return self.buffer[self.property_at[:, indices]]
+
     def strings(self, position: int, indices: np.ndarray) -> list[bytes]:
         """The values of the string properties at `position` (0 to KEPT_PROPERTIES - 1) of the records."""
-        data = self.data
-        return [data[start:start + size] for start, size in
-                zip(self.value_at[position, indices].tolist(), self.value_size[position, indices].tolist())]
+        data, at = self.data, self.property_at[position, indices] + 5
+        sizes = _gather(self.buffer, at - 4, 4).view("<u4")[:, 0]
+        return [data[start:start + size] for start, size in zip(at.tolist(), sizes.tolist())]
 
     def int64(self, position: int, indices: np.ndarray) -> np.ndarray:
         """(k,) int64: the values of the `L` properties at `position` of the records."""
-        return _gather(self.buffer, self.value_at[position, indices], 8).view("<i8")[:, 0]
-
-    def byte(self, offsets: np.ndarray) -> np.ndarray:
-        return self.buffer[offsets]
+        return _gather(self.buffer, self.property_at[position, indices] + 1, 8).view("<i8")[:, 0]
 
     @property
     def buffer(self) -> np.ndarray:
@@ -280,10 +279,9 @@ def _walk_fbx(data: bytes) -> _FbxRecords:
     name_at = start + header.size
     name_length = fields["name"].astype(np.int64)
     properties_at = name_at + name_length
-    codes, value_at, value_size, compressed = _read_properties(
+    property_at, compressed = _read_properties(
         buffer, properties_at, properties_at + fields["bytes"].astype(np.int64), count)
-    return _FbxRecords(data, depth, name_at, name_length, count, codes, value_at, value_size,
-                       compressed)
+    return _FbxRecords(data, depth, name_at, name_length, count, property_at, compressed)
 
 
 def _record_offsets(data: bytes, header: struct.Struct) -> tuple[list[int], list[int], list[int]]:
@@ -330,8 +328,8 @@ def _record_offsets(data: bytes, header: struct.Struct) -> tuple[list[int], list
 def _read_properties(buffer: np.ndarray, start: np.ndarray, stop: np.ndarray, count: np.ndarray):
     """Parse the properties of all records together, step k reading the k-th property of every record
     that has one. start, stop, count: (n,) int64 per record: where its properties begin, where the header
-    says they end, how many there are. Returns codes, value_at, value_size (KEPT_PROPERTIES, n) and the
-    compressed arrays. FbxUnreadable: a type code the parser does not know, a property past `stop`, an
+    says they end, how many there are. Returns where the first KEPT_PROPERTIES properties of each record
+    start, (KEPT_PROPERTIES, n) int64, and the compressed arrays. FbxUnreadable: a type code the parser does not know, a property past `stop`, an
     uncompressed array whose bytes are not its length, an encoding other than 0 (raw) and 1 (zlib: the
     parser reads any other as raw; we do not guess), more compressed data than we inflate, or properties
     that end short of `stop`."""
@@ -339,7 +337,7 @@ def _read_properties(buffer: np.ndarray, start: np.ndarray, stop: np.ndarray, co
     # in 16 bits, FBX_MAX_PROPERTIES).
     order = np.argsort(-count.astype(np.int16), kind="stable")
     counts, cursor, limit = count[order], start[order], stop[order]
-    kept = np.zeros((3 * KEPT_PROPERTIES, count.size), np.int64)  # code, value_at, value_size rows, in `order`
+    property_at = np.zeros((KEPT_PROPERTIES, count.size), np.int64)
     compressed, inflated = [], 0
     # The 4-byte little-endian number at every byte offset (a view, no copy): a string's length, an
     # array's stored size.
@@ -372,18 +370,14 @@ def _read_properties(buffer: np.ndarray, start: np.ndarray, stop: np.ndarray, co
             if inflated > FBX_MAX_INFLATED_BYTES:
                 raise FbxUnreadable("more compressed array data than the pre-screen inflates")
             compressed += zip(value_at[arrays][zipped].tolist(), stored[zipped].tolist(), expected[zipped].tolist())
+        if step < KEPT_PROPERTIES:
+            property_at[step, order[:active]] = at
         # A property that overruns its record leaves the next one past `end` (refused above) or the
         # last one ending elsewhere than `stop` (refused below).
         cursor[:active] = value_at + value_size
-        if step < KEPT_PROPERTIES:
-            kept[step, :active], kept[KEPT_PROPERTIES + step, :active] = code, value_at
-            kept[2 * KEPT_PROPERTIES + step, :active] = value_size
     if (cursor != limit).any():
         raise FbxUnreadable("a record whose properties do not end where its header says")
-    rank = np.empty_like(order)
-    rank[order] = np.arange(order.size)
-    codes, value_at, value_size = kept[:, rank].reshape(3, KEPT_PROPERTIES, count.size)
-    return codes.astype(np.uint8), value_at, value_size, compressed
+    return property_at, compressed
 
 
 def _gather(buffer: np.ndarray, positions: np.ndarray, width: int) -> np.ndarray:
