@@ -207,13 +207,17 @@ def export_anymate(run_root: Path, out: Path, split: str = "all", chunk_records:
     files: list[str] = []
     # torch takes seconds to import: it loads while the workers build the first records.
     torch = in_background(importlib.import_module, "torch")
-    for part in ("train", "test") if split == "all" else (split,):
-        jobs = (GroupJob(str(run.root), stored.shard, samples, group, meshes, part == "test")
-                for samples, group, meshes in _row_groups(run, part))
+    parts = ("train", "test") if split == "all" else (split,)
+    # Both splits on one pool of workers: their start-up is paid once.
+    jobs = [GroupJob(str(run.root), stored.shard, samples, group, meshes, part == "test")
+            for part in parts for samples, group, meshes in _row_groups(run, part)]
+    results = iter(zip(jobs, ordered_map(group_records, jobs, workers)))
+    pending = next(results, None)
+    for part in parts:
         records, chunk = [], 0
         written[part] = 0
-        for results in ordered_map(group_records, jobs, workers):
-            for record, reason in results:
+        while pending is not None and pending[0].with_mesh == (part == "test"):
+            for record, reason in pending[1]:
                 if record is None:
                     left_out[reason] += 1
                     continue
@@ -222,6 +226,7 @@ def export_anymate(run_root: Path, out: Path, split: str = "all", chunk_records:
                     files.append(_save(torch.result(), records, out / f"Anymate_train_{chunk}.pt"))
                     written[part] += len(records)
                     records, chunk = [], chunk + 1
+            pending = next(results, None)
         if part == "test":
             files.append(_save(torch.result(), records, out / "Anymate_test.pt"))
         elif records or chunk == 0:
