@@ -209,10 +209,10 @@ def surface_voxels(
     found = _SurfacePoints(r)
     # A point shared by triangles is taken once: the candidates it makes are tested against one of
     # them, which holds the point too.
-    owner = np.full(vertices.shape[0], -1)
-    owner[faces.reshape(-1)] = np.repeat(np.arange(faces.shape[0]), 3)
-    corners = np.flatnonzero(owner >= 0)
-    found.add(u[corners], owner[corners])
+    corner_owner = np.full(vertices.shape[0], -1)
+    corner_owner[faces.reshape(-1)] = np.repeat(np.arange(faces.shape[0]), 3)
+    corners = np.flatnonzero(corner_owner >= 0)
+    found.add(u[corners], corner_owner[corners])
     # A triangle whose corners' cells span at most two cells meets no cell that its corners do not
     # make a candidate: most triangles of a mesh finer than the grid.
     corner_cells = np.floor(u[faces]).astype(np.int64)
@@ -221,10 +221,10 @@ def surface_voxels(
     edges = np.sort(faces[rows][:, [[0, 1], [1, 2], [2, 0]]], axis=2).reshape(-1, 2)
     _, first = np.unique(edges[:, 0] * np.int64(vertices.shape[0]) + edges[:, 1], return_index=True)
     edges, edge_owner = edges[first], rows[first // 3]
+    tails, heads, spread = u[edges[:, 0]], u[edges[:, 1]], u[faces[rows]]
     for d in range(3):
-        found.add_edge_crossings(u[edges[:, 0]], u[edges[:, 1]], d, edge_owner)
-    for d in range(3):
-        found.add_line_crossings((tri[rows] - low) / h, d, rows)
+        found.add_edge_crossings(tails, heads, d, edge_owner)
+        found.add_line_crossings(spread, d, rows)
     flat[found.marked()] = True
     owner, linear = found.candidates()
     _test_pairs(tri, owner, linear, flat, r, low, h)
