@@ -209,14 +209,14 @@ def export_anymate(run_root: Path, out: Path, split: str = "all", chunk_records:
     torch = in_background(importlib.import_module, "torch")
     parts = ("train", "test") if split == "all" else (split,)
     # Both splits on one pool of workers: their start-up is paid once.
-    jobs = [GroupJob(str(run.root), stored.shard, samples, group, meshes, part == "test")
+    jobs = [GroupJob(str(run.root), stored.shard, samples, group, meshes, part)
             for part in parts for samples, group, meshes in _row_groups(run, part)]
     results = iter(zip(jobs, ordered_map(group_records, jobs, workers)))
     pending = next(results, None)
     for part in parts:
         records, chunk = [], 0
         written[part] = 0
-        while pending is not None and pending[0].with_mesh == (part == "test"):
+        while pending is not None and pending[0].split == part:
             for record, reason in pending[1]:
                 if record is None:
                     left_out[reason] += 1
@@ -264,7 +264,12 @@ class GroupJob:
     samples: str
     group: int
     meshes: dict  # asset id -> (meshes file, row group)
-    with_mesh: bool
+    split: str
+
+    @property
+    def with_mesh(self) -> bool:
+        """Test records carry the mesh (the official evaluation reads it)."""
+        return self.split == "test"
 
 
 def group_records(job: GroupJob) -> list[tuple[dict | None, str | None]]:
@@ -272,9 +277,9 @@ def group_records(job: GroupJob) -> list[tuple[dict | None, str | None]]:
     from anymate_data.run.layout import RunDir
 
     meshes = {}
-    for asset, (path, group) in job.meshes.items():
-        rows = table_rows(pq.ParquetFile(path).read_row_group(group))
-        meshes[asset] = next(row for row in rows if row["asset_id"] == asset)
+    for path, group in dict.fromkeys(job.meshes.values()):  # each mesh row group read once
+        meshes.update((row["asset_id"], row) for row in table_rows(pq.ParquetFile(path).read_row_group(group))
+                      if row["asset_id"] in job.meshes)
     posing = PosedMeshes(RunDir(Path(job.run_root)), job.shard)
     return [sample_record(row, meshes[row["asset_id"]], posing.mesh_of(row, meshes[row["asset_id"]]), job.with_mesh)
             for row in table_rows(pq.ParquetFile(job.samples).read_row_group(job.group))]
