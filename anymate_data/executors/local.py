@@ -10,12 +10,14 @@ a new pool and resubmits the tasks that had not finished; their journals keep wh
 
 from __future__ import annotations
 
+import itertools
 import multiprocessing
 import multiprocessing.util
 import signal
+import threading
 from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, as_completed, wait
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, as_completed, wait
 from concurrent.futures.process import BrokenProcessPool
 
 from tqdm import tqdm
@@ -26,6 +28,10 @@ from anymate_data.run.tasks import Task
 from anymate_data.run.engine import Stage, TaskSummary, close_open_resources, execute_task
 
 POOL_RESTARTS = 2
+# tqdm's monitor thread only re-tunes the refresh of a bar that stalls, and it outlives the bars: every
+# pool started after a progress bar (objaverse's too) would then have to spawn instead of fork
+# (`_map_context`). Off for every tqdm bar of the process.
+tqdm.monitor_interval = 0
 #: Jobs in flight per process in `ordered_map`: enough to keep each busy, few enough to bound memory.
 JOBS_IN_FLIGHT_PER_WORKER = 4
 
@@ -116,25 +122,38 @@ def _run_pool(stage, run, config, tasks, done) -> list[Task]:
 def ordered_map(function: Callable, jobs: Iterable, workers: int) -> Iterator:
     """``map(function, jobs)`` on `workers` processes: results in the order of `jobs`, with only a few
     jobs in flight at a time (unlike `ProcessPoolExecutor.map`, which submits them all at once).
-    `function` must be importable by name; one worker runs everything here, in this process."""
+    `function` must be importable by name; one worker runs everything here, in this process.
+
+    The processes start, and the first jobs are handed out, before this returns: a thread the caller
+    starts afterwards cannot exist when they are forked (see `_map_context`).
+    """
     if workers <= 1:
-        yield from map(function, jobs)
-        return
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-        pending: deque = deque()
-        for job in jobs:
-            pending.append(pool.submit(function, job))
-            if len(pending) >= workers * JOBS_IN_FLIGHT_PER_WORKER:
-                yield pending.popleft().result()
-        while pending:
-            yield pending.popleft().result()
+        return map(function, jobs)
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=_map_context())
+    jobs = iter(jobs)
+    pending = deque(pool.submit(function, job) for job in itertools.islice(jobs, workers * JOBS_IN_FLIGHT_PER_WORKER))
+    return _drain(pool, function, jobs, pending)
 
 
-def in_background(function: Callable, *args) -> Future:
-    """``function(*args)`` on a thread of its own, started now (e.g. a slow import that can overlap
-    the work the caller hands to `ordered_map`); its result is the future's."""
-    threads = ThreadPoolExecutor(max_workers=1)
-    future = threads.submit(function, *args)
-    threads.shutdown(wait=False)
-    return future
+def _drain(pool: ProcessPoolExecutor, function: Callable, jobs: Iterator, pending: deque) -> Iterator:
+    with pool:
+        try:
+            while pending:
+                result = pending.popleft().result()
+                pending.extend(pool.submit(function, job) for job in itertools.islice(jobs, 1))
+                yield result
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+
+
+def _map_context():
+    """Fork while this process runs no other Python thread, spawn otherwise.
+
+    A forked child starts at once with every module its parent imported, where a spawned one imports
+    them all again. It keeps only the forking thread, so a lock another thread held at
+    that moment would stay held in the child forever; with no other thread there is none. The C
+    libraries' own threads (the BLAS pool, Arrow's) are remade in the child by their fork handlers.
+    """
+    alone = threading.active_count() == 1 and "fork" in multiprocessing.get_all_start_methods()
+    return multiprocessing.get_context("fork" if alone else "spawn")

@@ -21,19 +21,16 @@ out with a counted reason, never truncated.
 from __future__ import annotations
 
 import dataclasses
-import importlib
-import importlib.util
 import json
-import os
-import sys
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
 
-from anymate_data.errors import UserError, missing_extra
+from anymate_data.errors import UserError
 from anymate_data.geometry.joints import joints_and_connectivity
+from anymate_data.export.torch_file import save_atomic
 from anymate_data.geometry.voxels import lattice_voxels
 from anymate_data.shards.reader import shard_files, table_rows
 
@@ -120,17 +117,9 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.asarray(trimesh.Trimesh(vertices, faces, process=False).vertex_normals, dtype=np.float64)
 
 
-def as_tensors(torch, record: dict) -> dict:
-    """The record with its arrays as the torch tensors the official loader reads. Keys are interned so
-    that the pickle shares them across records, as it does for records built in this process: the file
-    is then the same whichever process built a record."""
-    return {sys.intern(key): torch.from_numpy(value) if isinstance(value, np.ndarray) else value
-            for key, value in record.items()}
-
-
 def sample_record(row: dict, mesh: dict, mesh_vertices: np.ndarray, with_mesh: bool):
     """The official record of one sample row (as `iter_rows` gives it), with numpy arrays where the official
-    record has tensors (`as_tensors`), or (None, reason) when it cannot be held.
+    record has tensors (`torch_file.save` turns them into tensors), or (None, reason) when it cannot be held.
 
     mesh_vertices : (V, 3) the asset's mesh in the row's space (posed for a keyframe sample).
     """
@@ -185,14 +174,12 @@ def export_anymate(run_root: Path, out: Path, split: str = "all", chunk_records:
     workers : processes that build the records (the run's `run.workers` by default); the files are
     the same for any number.
     """
-    if not _installed("torch"):
-        raise missing_extra("torch", "train")
     if split not in SPLITS:
         raise UserError(f"export: --split must be one of {', '.join(SPLITS)}; got {split!r}")
     if chunk_records < 1:
         raise UserError("export: --chunk-size must be at least 1")
     from anymate_data.config import config_from_dict
-    from anymate_data.executors.local import in_background, ordered_map
+    from anymate_data.executors.local import ordered_map
     from anymate_data.run.layout import RunDir
 
     run = RunDir(Path(run_root))
@@ -205,8 +192,6 @@ def export_anymate(run_root: Path, out: Path, split: str = "all", chunk_records:
     written: dict[str, int] = {}
     left_out: Counter = Counter()
     files: list[str] = []
-    # torch takes seconds to import: it loads while the workers build the first records.
-    torch = in_background(importlib.import_module, "torch")
     parts = ("train", "test") if split == "all" else (split,)
     # Both splits on one pool of workers: their start-up is paid once.
     jobs = [GroupJob(str(run.root), stored.shard, samples, group, meshes, part)
@@ -223,14 +208,14 @@ def export_anymate(run_root: Path, out: Path, split: str = "all", chunk_records:
                     continue
                 records.append(record)
                 if part == "train" and len(records) == chunk_records:
-                    files.append(_save(torch.result(), records, out / f"Anymate_train_{chunk}.pt"))
+                    files.append(save_atomic(records, out / f"Anymate_train_{chunk}.pt"))
                     written[part] += len(records)
                     records, chunk = [], chunk + 1
             pending = next(results, None)
         if part == "test":
-            files.append(_save(torch.result(), records, out / "Anymate_test.pt"))
+            files.append(save_atomic(records, out / "Anymate_test.pt"))
         elif records or chunk == 0:
-            files.append(_save(torch.result(), records, out / f"Anymate_train_{chunk}.pt"))
+            files.append(save_atomic(records, out / f"Anymate_train_{chunk}.pt"))
         written[part] += len(records)
     result = ExportResult(str(out), written, dict(left_out), files)
     (out / "export.json").write_text(json.dumps(dataclasses.asdict(result), indent=2, sort_keys=True))
@@ -329,18 +314,3 @@ class PosedMeshes:
         posed = linear_blend_skinning(rig.vertices, rig.weight_indptr, rig.weight_bones, rig.weight_values,
                                       matrices)[0]
         return (posed - center) * scale
-
-
-def _installed(module: str) -> bool:
-    try:
-        return importlib.util.find_spec(module) is not None
-    except (ImportError, ValueError):
-        return False
-
-
-def _save(torch, records: list[dict], path: Path) -> str:
-    """`torch.save` of the records (numpy arrays as tensors), written atomically."""
-    temporary = path.with_name(f".{path.name}.tmp")
-    torch.save([as_tensors(torch, record) for record in records], temporary)
-    os.replace(temporary, path)
-    return str(path)
