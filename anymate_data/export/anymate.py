@@ -30,6 +30,7 @@ import pyarrow.parquet as pq
 
 from anymate_data.errors import UserError
 from anymate_data.geometry.joints import joints_and_connectivity
+from anymate_data.geometry.sampling import bounds, cross_rows
 from anymate_data.export.torch_file import save_atomic
 from anymate_data.geometry.voxels import lattice_voxels
 from anymate_data.shards.reader import shard_files, table_rows
@@ -79,7 +80,7 @@ def to_y_up(points: np.ndarray) -> np.ndarray:
 
 def official_frame(mesh_vertices: np.ndarray, sample_points: np.ndarray) -> OfficialFrame:
     """The official normalization of one sample: from its mesh's bbox and its sampled points."""
-    low, high = mesh_vertices.min(axis=0).astype(np.float64), mesh_vertices.max(axis=0).astype(np.float64)
+    low, high = (corner.astype(np.float64) for corner in bounds(np.asarray(mesh_vertices)))
     side = float((high - low).max())
     if not side > 0:
         raise ValueError("a mesh of zero size")
@@ -110,11 +111,46 @@ def padded_weights(indptr: np.ndarray, bones: np.ndarray, values: np.ndarray, n_
     return index, weight
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(V, 3) area-weighted unit vertex normals (trimesh's, with vertex order kept)."""
-    import trimesh
+#: Vectors shorter than this have no direction (trimesh's zero tolerance, so that the normals are its own).
+ZERO_LENGTH = float(np.finfo(np.float64).resolution * 100)
 
-    return np.asarray(trimesh.Trimesh(vertices, faces, process=False).vertex_normals, dtype=np.float64)
+
+def _unit_rows(vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 3) rows scaled to length 1, rows shorter than ZERO_LENGTH left as zeros; and which were not."""
+    length = np.sqrt(vectors[:, 0] ** 2 + vectors[:, 1] ** 2 + vectors[:, 2] ** 2)
+    valid = length > ZERO_LENGTH
+    unit = np.zeros_like(vectors)
+    unit[valid] = vectors[valid] / length[valid, None]
+    return unit, valid
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) float64 unit vertex normals, vertex order kept: the unit normals of the faces around each
+    vertex, each weighted by the face's corner angle at it (Thuermer & Wuethrich 1998), as trimesh
+    computes a mesh's vertex normals (the official preprocessing reads trimesh's). Faces of zero area
+    are left out; a face whose corner angles are all zero counts with weight 1 at a vertex that no
+    other face weighs; a vertex of no face gets (0, 0, 0)."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    tri = vertices[faces]
+    face_normal, has_area = _unit_rows(cross_rows(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+    u, v, w = (_unit_rows(tri[:, b] - tri[:, a])[0] for a, b in ((0, 1), (0, 2), (1, 2)))
+    angles = np.empty(faces.shape)
+    angles[:, 0] = np.arccos(np.clip(_sum3(u * v), -1.0, 1.0))
+    angles[:, 1] = np.arccos(np.clip(-_sum3(u * w), -1.0, 1.0))
+    angles[:, 2] = np.pi - angles[:, 0] - angles[:, 1]
+    faces, face_normal, angles = faces[has_area], face_normal[has_area], angles[has_area]
+    corners = faces.reshape(-1)
+    if not angles.all():
+        total = np.bincount(corners, weights=angles.reshape(-1), minlength=vertices.shape[0])
+        angles = np.where(total[faces] > 0.0, angles, 1.0)
+    summed = np.stack([np.bincount(corners, weights=(angles * face_normal[:, c : c + 1]).reshape(-1),
+                                   minlength=vertices.shape[0]) for c in range(3)], axis=1)
+    return _unit_rows(summed)[0]
+
+
+def _sum3(a: np.ndarray) -> np.ndarray:
+    return a[:, 0] + a[:, 1] + a[:, 2]
 
 
 def sample_record(row: dict, mesh: dict, mesh_vertices: np.ndarray, with_mesh: bool):

@@ -17,7 +17,7 @@ import dataclasses
 
 import numpy as np
 
-from anymate_data.geometry.sampling import cross_rows
+from anymate_data.geometry.sampling import bounds, cross_rows
 from anymate_data.geometry.skinning import linear_blend_skinning
 
 
@@ -66,7 +66,7 @@ def select_keyframes(rest_heads: np.ndarray, posed_heads: np.ndarray, max_count:
 
 def normalize_to_unit_box(points: np.ndarray) -> tuple[np.ndarray, float]:
     """Center and scale so the points fit [-1, 1]: returns (center (3,), scale)."""
-    low, high = points.min(axis=0), points.max(axis=0)
+    low, high = bounds(np.asarray(points))
     center = (low + high) / 2.0
     half = float(np.max(high - low) / 2.0)
     return center, (1.0 / half if half > 0 else 1.0)

@@ -101,6 +101,14 @@ def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     )
 
 
+def bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(3,) low and high corners of (n, 3) points' bounding box, per column: numpy's reductions over
+    axis 0 of an (n, 3) array are many times slower than over each strided column."""
+    low = np.array([points[:, c].min() for c in range(3)], dtype=points.dtype)
+    high = np.array([points[:, c].max() for c in range(3)], dtype=points.dtype)
+    return low, high
+
+
 def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(F,) float64 triangle areas."""
     vertices = np.asarray(vertices, dtype=np.float64)

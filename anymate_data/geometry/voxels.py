@@ -47,6 +47,7 @@ import scipy.sparse.csgraph
 from scipy import ndimage
 
 from anymate_data.geometry.inside import INSIDE_THRESHOLD, winding_numbers
+from anymate_data.geometry.sampling import bounds
 
 #: Official grid resolution along each axis (the consumers' 64^3 over [-1, 1]^3).
 OFFICIAL_RESOLUTION = 64
@@ -437,7 +438,7 @@ def solid_voxels(
     vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     centers = voxel_centers(resolution, low, high)
-    lo, hi = tri.reshape(-1, 3).min(axis=0), tri.reshape(-1, 3).max(axis=0)
+    lo, hi = bounds(tri.reshape(-1, 3))
     # Only the centers inside the mesh's bounding box can be inside the mesh (the cap lies within it).
     first = np.searchsorted(centers, lo, side="left")
     last = np.searchsorted(centers, hi, side="right")
@@ -486,7 +487,8 @@ def solid_voxels(
                 # |w_C| < 1/2 farther than sqrt(area(C) / 2 pi) from C: there k alone decides.
                 area = 0.5 * np.linalg.norm(np.cross(cap[:, 1] - cap[:, 0], cap[:, 2] - cap[:, 0]), axis=1).sum()
                 p = points(cells)
-                gap = np.maximum(cap.reshape(-1, 3).min(axis=0) - p, 0) + np.maximum(p - cap.reshape(-1, 3).max(axis=0), 0)
+                cap_low, cap_high = bounds(cap.reshape(-1, 3))
+                gap = np.maximum(cap_low - p, 0) + np.maximum(p - cap_high, 0)
                 near = settled & (np.einsum("ij,ij->i", gap, gap) * 2 * np.pi <= area * (1 + 1e-6))
                 if near.any():
                     cheap = near.sum() * cap.shape[0] <= EXACT_WINDING_PAIRS
@@ -542,10 +544,17 @@ def boundary_edges(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
     keep = a != b
     a, b = a[keep], b[keep]
     n = np.int64(welded.shape[0])
-    if np.array_equal(np.sort(a * n + b), np.sort(b * n + a)):
+    # One sort groups the undirected edges (key: lower end * n + higher end), each group's uses
+    # against its direction after them (the lowest bit: 1 where the edge runs from its lower end).
+    forward = a < b
+    ordered = np.sort((np.minimum(a, b) * n + np.maximum(a, b)) * 2 + forward)
+    key = ordered >> 1
+    starts = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
+    uses = np.diff(np.append(starts, key.size))
+    net = 2 * np.add.reduceat(ordered & 1, starts) - uses
+    if not net.any():
         return welded, np.zeros((0, 2), dtype=np.int64)  # each edge as often in both directions: closed
-    key, inverse = np.unique(np.minimum(a, b) * n + np.maximum(a, b), return_inverse=True)
-    net = np.bincount(inverse, weights=np.where(a < b, 1.0, -1.0), minlength=key.size).astype(np.int64)
+    key = key[starts]
     lo, hi = key // n, key % n
     count = np.abs(net)
     tail = np.repeat(np.where(net > 0, lo, hi), count)
@@ -632,5 +641,8 @@ def lattice_voxels(
     """
     h = 2.0 / resolution
     grid = solid_voxels(vertices, faces, resolution + 1, -1.0 - h / 2, 1.0 + h / 2, exact_winding)
-    cells = np.minimum(np.argwhere(grid), resolution - 1)
-    return occupied_indices(indices_to_grid(cells, resolution), OFFICIAL_INDEX_DTYPE)
+    for axis in range(3):  # fold the last layer onto the one before it
+        grid = np.moveaxis(grid, axis, 0)
+        grid = np.concatenate([grid[: resolution - 1], grid[resolution - 1 : resolution] | grid[resolution:]])
+        grid = np.moveaxis(grid, 0, axis)
+    return occupied_indices(grid, OFFICIAL_INDEX_DTYPE)
