@@ -29,7 +29,6 @@ import hashlib
 
 import numpy as np
 import scipy.sparse
-from scipy.spatial import cKDTree
 
 #: A face with area <= this * (bbox diagonal)^2 is degenerate and never sampled.
 DEGENERATE_AREA_RTOL = 1e-14
@@ -247,6 +246,8 @@ def sample_surface_points(
     if np.any(fallback):
         weighted = np.flatnonzero(_row_sums(vertex_weights) > 0.0)
         if weighted.size:
+            from scipy.spatial import cKDTree  # here: the Blender workers import this module, never the tree
+
             _, nearest = cKDTree(vertices[weighted]).query(points[fallback], k=1)
             # A fallback point takes its nearest weighted vertex's row whole.
             corner_vertices, coefficients = corner_vertices.copy(), coefficients.copy()
