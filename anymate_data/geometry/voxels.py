@@ -201,8 +201,10 @@ def surface_voxels(
     vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     tri = vertices[faces]
-    in_cube = _all3((_max3(tri) >= low) & (_min3(tri) <= high))
-    tri, faces = tri[in_cube], faces[in_cube]
+    v_low, v_high = bounds(vertices) if vertices.shape[0] else (np.zeros(3), np.zeros(3))
+    if not (np.all(v_low >= low) and np.all(v_high <= high)):  # some vertex off the cube: which faces?
+        in_cube = _all3((_max3(tri) >= low) & (_min3(tri) <= high))
+        tri, faces = tri[in_cube], faces[in_cube]
     if tri.shape[0] == 0:
         return grid
     flat = grid.reshape(-1)
@@ -216,7 +218,7 @@ def surface_voxels(
     found.add(u[corners], corner_owner[corners])
     # A triangle whose corners' cells span at most two cells meets no cell that its corners do not
     # make a candidate: most triangles of a mesh finer than the grid.
-    corner_cells = np.floor(u[faces]).astype(np.int64)
+    corner_cells = np.floor(u).astype(np.int64)[faces]
     extent = _max3(corner_cells) - _min3(corner_cells) + 1
     rows = np.flatnonzero(extent[:, 0] * extent[:, 1] * extent[:, 2] > 2)
     edges = np.sort(faces[rows][:, [[0, 1], [1, 2], [2, 0]]], axis=2).reshape(-1, 2)
@@ -248,16 +250,22 @@ class _SurfacePoints:
             return
         base = np.floor(points).astype(np.int64)
         frac = points - base
-        sure_lo, sure_hi = base.copy(), base.copy()
+        off_grid = (frac > NEAR_GRID) & (frac < 1.0 - NEAR_GRID)
         near_lo = base - (frac <= NEAR_GRID)
         near_hi = base + (frac >= 1.0 - NEAR_GRID)
         for d in on_planes:
-            sure_lo[:, d] = near_lo[:, d] = base[:, d] - 1
-            sure_hi[:, d] = near_hi[:, d] = base[:, d]
-        inside = (near_lo >= 0) & (near_hi < self.r)
-        # Points whose every cell is sure and inside the cube need no test.
-        sure = _all3((sure_lo == near_lo) & (sure_hi == near_hi) & inside)
-        self._marked.append(self._box_cells(sure_lo[sure], sure_hi[sure])[0])
+            off_grid[:, d] = True
+            near_lo[:, d] = base[:, d] - 1
+            near_hi[:, d] = base[:, d]
+        # Points whose every cell is sure and inside the cube need no test: one cell along each axis,
+        # two across each plane they lie on.
+        sure = _all3(off_grid & (near_lo >= 0) & (near_hi < self.r))
+        lo = near_lo[sure]
+        first = (lo[:, 0] * self.r + lo[:, 1]) * self.r + lo[:, 2]
+        steps = [0]
+        for d in on_planes:
+            steps += [step + self.r ** (2 - d) for step in steps]
+        self._marked.append((first[:, None] + np.array(steps)).reshape(-1))
         doubt = ~sure
         linear, row = self._box_cells(np.maximum(near_lo[doubt], 0), np.minimum(near_hi[doubt], self.r - 1))
         self._candidates.append((owner[doubt][row], linear))
@@ -332,27 +340,28 @@ def _projected_hits(uv: np.ndarray, offset: float, size: tuple[int, int]):
     last = np.minimum(np.floor(hi + NEAR_GRID).astype(np.int64), np.array(size) - 1)
     extent = np.maximum(last - first + 1, 0)
     count = extent[:, 0] * extent[:, 1]
+    # Most triangles of a fine mesh hold no lattice point: only the others go on.
+    some = np.flatnonzero(count)
+    uv, first, extent, count = uv[some], first[some], extent[some], count[some]
+    # Per triangle and corner c, the edge p -> q opposite it (p = corner c + 1, q = corner c + 2):
+    # e[:, c] below is twice the signed area of the triangle with corner c moved to the lattice point;
+    # the three add up to twice the projected triangle's signed area.
+    px, py = uv[:, [1, 2, 0], 0], uv[:, [1, 2, 0], 1]
+    dx, dy = uv[:, [2, 0, 1], 0] - px, uv[:, [2, 0, 1], 1] - py
+    edge_near = NEAR_GRID * np.hypot(dx, dy)
     for f0, f1 in _chunks(count, CROSSING_PAIR_CHUNK):
         owner = np.repeat(np.arange(f0, f1), count[f0:f1])
         rank = _ranks(count[f0:f1])
         ey = extent[owner, 1]
         i, j = first[owner, 0] + rank // ey, first[owner, 1] + rank % ey
-        qx, qy = i + offset, j + offset
-        t = uv[owner]
-        # e[:, c]: twice the signed area of the triangle with corner c moved to the point; the three add
-        # up to twice the projected triangle's signed area.
-        e = np.empty((owner.size, 3))
-        near = np.empty((owner.size, 3))
-        for c in range(3):
-            p, q = t[:, (c + 1) % 3], t[:, (c + 2) % 3]
-            dx, dy = q[:, 0] - p[:, 0], q[:, 1] - p[:, 1]
-            e[:, c] = dx * (qy - p[:, 1]) - dy * (qx - p[:, 0])
-            near[:, c] = NEAR_GRID * np.hypot(dx, dy)
+        qx, qy = (i + offset)[:, None], (j + offset)[:, None]
+        e = dx[owner] * (qy - py[owner]) - dy[owner] * (qx - px[owner])
+        near = edge_near[owner]
         area = _sum3(e)
         signed = e * np.where(area >= 0, 1.0, -1.0)[:, None]
         hit = _all3(signed > near)
         degenerate = ~hit & _all3(signed >= -near)
-        yield (owner[hit], i[hit], j[hit], e[hit] / area[hit, None], np.sign(area[hit]),
+        yield (some[owner[hit]], i[hit], j[hit], e[hit] / area[hit, None], np.sign(area[hit]),
                (i[degenerate], j[degenerate]))
 
 
