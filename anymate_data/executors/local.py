@@ -10,6 +10,7 @@ a new pool and resubmits the tasks that had not finished; their journals keep wh
 
 from __future__ import annotations
 
+import ctypes
 import itertools
 import multiprocessing
 import multiprocessing.util
@@ -36,7 +37,24 @@ tqdm.monitor_interval = 0
 JOBS_IN_FLIGHT_PER_WORKER = 4
 
 
+# glibc's malloc gives freed blocks above a threshold back to the kernel (munmap, or trimming the top
+# of the heap), so numpy temporaries of a few MB allocated again and again fault in every page anew;
+# on the export's voxel grids that cost a quarter of the time. Keep them instead (mallopt's params).
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+MMAP_THRESHOLD_BYTES = 32 << 20  # blocks below this come from the heap
+TRIM_THRESHOLD_BYTES = 64 << 20  # free memory at the heap's top kept up to this much
+
+
+def keep_freed_memory() -> None:
+    """Tune this process's malloc for numpy work as above; nothing where the C library has no mallopt."""
+    mallopt = getattr(ctypes.CDLL(None), "mallopt", None)
+    if mallopt is not None:
+        mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)
+        mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES)
+
+
 def _pool_initializer() -> None:
+    keep_freed_memory()
     # Pool processes leave through os._exit, which skips atexit; multiprocessing's finalizers do run.
     multiprocessing.util.Finalize(None, close_open_resources, exitpriority=10)
     # Ctrl-C reaches the whole process group; the parent alone decides what happens then (below).
@@ -45,6 +63,7 @@ def _pool_initializer() -> None:
 
 def run_tasks_local(stage: Stage, run: RunDir, config: Config, tasks: list[Task], quiet: bool = False
                     ) -> list[TaskSummary]:
+    keep_freed_memory()  # for the tasks run in this process; pool processes run `_pool_initializer`
     total = sum(len(t.items) for t in tasks)
     counts: Counter = Counter()
     summaries: list[TaskSummary] = []
@@ -127,9 +146,10 @@ def ordered_map(function: Callable, jobs: Iterable, workers: int) -> Iterator:
     The processes start, and the first jobs are handed out, before this returns: a thread the caller
     starts afterwards cannot exist when they are forked (see `_map_context`).
     """
+    keep_freed_memory()  # here, and so in forked workers; spawned ones run the initializer
     if workers <= 1:
         return map(function, jobs)
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=_map_context())
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=_map_context(), initializer=keep_freed_memory)
     jobs = iter(jobs)
     pending = deque(pool.submit(function, job) for job in itertools.islice(jobs, workers * JOBS_IN_FLIGHT_PER_WORKER))
     return _drain(pool, function, jobs, pending)

@@ -18,6 +18,7 @@ from anymate_data.config import Config
 from anymate_data.errors import missing_extra
 from anymate_data.run.layout import RunDir
 from anymate_data.run.tasks import Task
+from anymate_data.executors.local import keep_freed_memory
 from anymate_data.run.engine import Stage, TaskSummary, execute_task
 
 TASK_RETRIES = 3
@@ -42,10 +43,15 @@ def connect(config: Config):
     return ray
 
 
+def _ray_task(stage: Stage, root: str, config: dict, task: Task) -> TaskSummary:
+    keep_freed_memory()  # in the Ray worker process, as the local executor's pool processes do
+    return execute_task(stage, root, config, task)
+
+
 def run_tasks_ray(stage: Stage, run: RunDir, config: Config, tasks: list[Task], quiet: bool = False
                   ) -> list[TaskSummary]:
     ray = connect(config)
-    remote_task = ray.remote(num_cpus=1, max_retries=TASK_RETRIES)(execute_task)
+    remote_task = ray.remote(num_cpus=1, max_retries=TASK_RETRIES)(_ray_task)
     root = str(run.root.resolve())
     config_dict = config.to_dict()
     queue = list(tasks)
