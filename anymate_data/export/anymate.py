@@ -97,8 +97,10 @@ def padded_weights(indptr: np.ndarray, bones: np.ndarray, values: np.ndarray, n_
     keep = values > 0
     rows = np.repeat(np.arange(n_rows), counts)[keep]
     bones, values = bones[keep], values[keep]
-    order = np.lexsort((bones, rows))
-    rows, bones, values = rows[order], bones[order], values[order]
+    key = rows * (np.int64(bones.max()) + 1 if bones.size else 1) + bones
+    if not np.all(key[1:] > key[:-1]):  # rows are in order in CSR; their bones need not be
+        order = np.lexsort((bones, rows))
+        rows, bones, values = rows[order], bones[order], values[order]
     per_row = np.bincount(rows, minlength=n_rows)
     width = max(int(per_row.max()) if per_row.size else 0, 1)
     starts = np.zeros(n_rows + 1, dtype=np.int64)

@@ -393,7 +393,7 @@ def _crossing_numbers(u: np.ndarray, shape: tuple[int, int, int]) -> tuple[np.nd
         z = np.einsum("pc,pc->p", bary, u[owner, :, 2])
         # Slot s of a column counts for its centers 0 .. s - 1, those below the crossing.
         slot = (i * ny + j) * (nz + 1) + np.clip(np.ceil(z - 0.5), 0, nz).astype(np.int64)
-        np.add.at(counts, slot, orientation.astype(np.int64))
+        counts += np.bincount(slot, weights=orientation, minlength=counts.size).astype(np.int64)  # sums of +-1: exact
     below = np.cumsum(counts.reshape(nx, ny, nz + 1), axis=2)
     return below[:, :, -1:] - below[:, :, :nz], degenerate.reshape(nx, ny)
 

@@ -1,11 +1,13 @@
-"""The export's vertex normals (the test records' `mesh_pc`) against trimesh's own, which the official
-preprocessing reads: the same angle-weighted normals, on closed, open, split and degenerate meshes."""
+"""Parts of the Anymate export that need no torch: the vertex normals of the test records' `mesh_pc`
+against trimesh's own, which the official preprocessing reads (the same angle-weighted normals, on
+closed, open, split and degenerate meshes), and the official padded weight rows against hand-written
+ones."""
 
 import numpy as np
 import pytest
 import trimesh
 
-from anymate_data.export.anymate import vertex_normals
+from anymate_data.export.anymate import padded_weights, vertex_normals
 
 
 def _trimesh_normals(vertices, faces):
@@ -47,3 +49,18 @@ def test_sphere_normals_point_outward():
     ours = vertex_normals(sphere.vertices, sphere.faces)
     radial = sphere.vertices / np.linalg.norm(sphere.vertices, axis=1, keepdims=True)
     assert np.min(np.sum(ours * radial, axis=1)) > 0.99
+
+
+@pytest.mark.parametrize("bone_order", ["ascending", "shuffled"])
+def test_padded_weights_by_hand(bone_order):
+    # Row 0: bones 3, 1 (0.25, 0.75); row 1: none; row 2: bone 2 and a zero weight on bone 0; row 3: 0, 1, 4.
+    rows = [[(1, 0.75), (3, 0.25)], [], [(0, 0.0), (2, 1.0)], [(0, 0.5), (1, 0.25), (4, 0.25)]]
+    if bone_order == "shuffled":
+        rows = [list(reversed(r)) for r in rows]
+    indptr = np.cumsum([0] + [len(r) for r in rows])
+    bones = np.array([b for r in rows for b, _ in r], dtype=np.int32)
+    values = np.array([w for r in rows for _, w in r], dtype=np.float32)
+    index, weight = padded_weights(indptr, bones, values, 4)
+    assert index.dtype == np.int8 and weight.dtype == np.float16
+    assert index.tolist() == [[1, 3, -1], [-1, -1, -1], [2, -1, -1], [0, 1, 4]]
+    assert weight.tolist() == [[0.75, 0.25, 0.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.5, 0.25, 0.25]]
