@@ -99,18 +99,14 @@ def mirror_options(run: RunDir, options: FetchSection) -> Iterator[FetchSection]
 
 
 def export_dataset(run: RunDir, config: Config, say=print) -> dict:
-    """The recipe's `[export]`: the shards in another dataset's format (torch writes the files); its
-    result, or why it was skipped."""
+    """The recipe's `[export]`: the shards in another dataset's format; its result. It needs no extra
+    (the Anymate files are written without torch), so a failure is the run's, not a skip."""
     from anymate_data.errors import UserError
     from anymate_data.export import FORMATS, export_run
 
     if config.export.format not in FORMATS:
         raise UserError(f"[export] format must be one of {', '.join(FORMATS)} (or empty); got {config.export.format!r}")
-    try:
-        result = export_run(run.root, run.root / config.export.out / config.export.format, config.export.format)
-    except UserError as exc:  # torch is an extra: without it the data pipeline is still complete
-        say(f"export: skipped ({exc})")
-        return {"skipped": str(exc)}
+    result = export_run(run.root, run.root / config.export.out / config.export.format, config.export.format)
     say(result.line())
     return dataclasses.asdict(result)
 

@@ -3,6 +3,7 @@
 import subprocess
 import sys
 import textwrap
+import zipfile
 
 from conftest import REPO
 
@@ -45,11 +46,33 @@ def test_cli_help_works_without_bpy_ray_torch():
     assert "extract" in proc.stdout
 
 
-def test_export_without_torch_names_the_extra(tmp_path):
-    (tmp_path / "run.json").write_text("{}")
+def test_export_writes_its_files_without_torch(tmp_path):
+    """The Anymate export needs no torch (anymate_data.export.torch_file writes torch's format): with
+    torch, bpy and ray blocked it writes both splits' files."""
+    from pipeline_fixtures import write_extracted
+    from rigs import chain_rig
+
+    from anymate_data.config import Config
+    from anymate_data.run.engine import run_stage
+    from anymate_data.run.layout import RunDir
+    from anymate_data.stages.filter import FilterStage
+    from anymate_data.stages.measure import MeasureStage
+    from anymate_data.stages.shard import ShardStage
+
+    base = Config()
+    config = type(base)(run=type(base.run)(workers=1, task_buckets=2),
+                        filter=type(base.filter)(test_fraction=0.5), shard=type(base.shard)(points=8192))
+    run = RunDir(tmp_path / "run")
+    write_extracted(run, {f"chain_{n}": chain_rig(n_bones=n, seed=n) for n in (10, 12, 14, 16)}, config=config)
+    for stage in (MeasureStage(), FilterStage(), ShardStage()):
+        run_stage(stage, run, config, quiet=True)
+    out = tmp_path / "out"
     code = BLOCKER.split("import anymate_data")[0] + (
-        f"from anymate_data.cli.app import main\nsys.exit(main(['export', {str(tmp_path)!r}, '--format', 'anymate', '--out', {str(tmp_path / 'out')!r}]))\n"
+        "from anymate_data.cli.app import main\n"
+        f"sys.exit(main(['export', {str(run.root)!r}, '--format', 'anymate', '--out', {str(out)!r}]))\n"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
-    assert proc.returncode == 2, proc.stderr
-    assert "pip install 'anymate-data[train]'" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert proc.returncode == 0, proc.stderr
+    for name in ("Anymate_train_0.pt", "Anymate_test.pt"):
+        with zipfile.ZipFile(out / name) as archive:
+            assert any(entry.endswith("/data.pkl") for entry in archive.namelist()), name
