@@ -548,11 +548,18 @@ def boundary_edges(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
     if faces.shape[0] == 0:
         return vertices[:0], np.zeros((0, 2), dtype=np.int64)
     welded, f = _weld(vertices, faces)
-    a = f.reshape(-1)
-    b = np.roll(f, -1, axis=1).reshape(-1)
+    tail, head = _net_edges(f, np.int64(welded.shape[0]))
+    return welded, np.stack([tail, head], axis=1)
+
+
+def _net_edges(faces: np.ndarray, n: np.int64) -> tuple[np.ndarray, np.ndarray]:
+    """The (tail, head) of each directed edge of `faces` (indices below n) left after an edge and its
+    reverse cancel, repeated by net multiplicity; both empty for a closed surface. Edges from a vertex
+    to itself are left out."""
+    a = faces.reshape(-1)
+    b = np.roll(faces, -1, axis=1).reshape(-1)
     keep = a != b
     a, b = a[keep], b[keep]
-    n = np.int64(welded.shape[0])
     # One sort groups the undirected edges (key: lower end * n + higher end), each group's uses
     # against its direction after them (the lowest bit: 1 where the edge runs from its lower end).
     forward = a < b
@@ -562,20 +569,26 @@ def boundary_edges(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
     uses = np.diff(np.append(starts, key.size))
     net = 2 * np.add.reduceat(ordered & 1, starts) - uses
     if not net.any():
-        return welded, np.zeros((0, 2), dtype=np.int64)  # each edge as often in both directions: closed
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)  # each edge as often both ways
     key = key[starts]
     lo, hi = key // n, key % n
     count = np.abs(net)
-    tail = np.repeat(np.where(net > 0, lo, hi), count)
-    head = np.repeat(np.where(net > 0, hi, lo), count)
-    return welded, np.stack([tail, head], axis=1)
+    return np.repeat(np.where(net > 0, lo, hi), count), np.repeat(np.where(net > 0, hi, lo), count)
+
+
+def _closed_as_indexed(faces: np.ndarray) -> bool:
+    """Closed already by vertex index, before coincident vertices are merged. Merging keeps every
+    cancelling pair cancelling (an edge that shrinks to a point goes in both directions), so such a
+    mesh is closed by `boundary_edges` too, and most meshes are found so without sorting positions."""
+    return faces.size > 0 and _net_edges(faces, np.int64(faces.max()) + 1)[0].size == 0
 
 
 def closed_surface(vertices: np.ndarray, faces: np.ndarray) -> bool:
     """Whether the oriented triangles form a closed surface (`boundary_edges` is empty): watertight and
     consistently oriented, self-intersecting meshes and unions of closed parts included. Their winding
     number is then integer-valued off the surface."""
-    return boundary_edges(vertices, faces)[1].shape[0] == 0
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    return _closed_as_indexed(faces) or boundary_edges(vertices, faces)[1].shape[0] == 0
 
 
 def closing_cap(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -596,6 +609,9 @@ def closing_cap(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np
     cap_faces : (E, 3) int64
         Indices into ``cap_vertices``; E is the number of boundary edges.
     """
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if _closed_as_indexed(faces):
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
     welded, edges = boundary_edges(vertices, faces)
     if edges.shape[0] == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
