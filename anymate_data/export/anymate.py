@@ -29,9 +29,9 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from anymate_data.errors import UserError
+from anymate_data.export.torch_file import save_atomic
 from anymate_data.geometry.joints import joints_and_connectivity
 from anymate_data.geometry.sampling import bounds, cross_rows
-from anymate_data.export.torch_file import save_atomic
 from anymate_data.geometry.voxels import lattice_voxels
 from anymate_data.shards.reader import shard_files, table_rows
 
