@@ -145,9 +145,9 @@ def _overlaps(tri: np.ndarray, centers: np.ndarray, half: float) -> np.ndarray:
 
 def _chunks(counts: np.ndarray, size: int):
     """(start, stop) ranges of consecutive items whose ``counts`` add up to about ``size`` each."""
-    bounds = np.searchsorted(np.cumsum(counts), np.arange(1, counts.sum() // size + 1) * size)
-    bounds = np.unique(np.concatenate([[0], bounds, [counts.size]]))
-    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    cuts = np.searchsorted(np.cumsum(counts), np.arange(1, counts.sum() // size + 1) * size)
+    cuts = np.unique(np.concatenate([[0], cuts, [counts.size]]))
+    return [(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
 
 
 def _test_pairs(tri: np.ndarray, owner: np.ndarray, linear: np.ndarray, flat: np.ndarray, r: int, low: float,
