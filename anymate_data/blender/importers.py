@@ -1,7 +1,7 @@
 """Import one untrusted asset into an empty Blender scene, with importer options chosen on purpose.
 
-`import_asset` always starts from factory settings (empty scene, script auto-execution off), so a failed
-import can leave nothing behind for the next asset. Before an importer runs, the file goes through
+`import_asset` always starts from an empty scene (anymate_data.blender.worker.reset_blender; script
+auto-execution off), so a failed import can leave nothing behind for the next asset. Before an importer runs, the file goes through
 `anymate_data.formats.prepare` (the reference policy and each format's own checks, bpy-free), and the
 importer reads what that gives: the asset's file, or a private copy with texture references stripped.
 One more door is closed here, inside Blender: the FBX importer opens texture paths through
@@ -59,7 +59,7 @@ class ImportedAsset:
 
     path: Path
     format: str  # "fbx" | "gltf" | "collada"
-    import_s: float  # factory reset + checks + importer
+    import_s: float  # reset + checks + importer
     error_lines: list[str]  # importer output lines that say ERROR (at most MAX_ERROR_LINES)
     gltf_document: dict | None  # the parsed glTF JSON (declared counts, original names)
     sidecars: list[str]  # files a .gltf names, relative to asset_root
@@ -68,7 +68,7 @@ class ImportedAsset:
 
 
 def reset_scene() -> None:
-    """Factory settings with an empty scene; script auto-execution stays off."""
+    """An empty scene of Blender's built-in startup file; script auto-execution stays off."""
     reset_blender(bpy)
 
 

@@ -40,7 +40,7 @@ HANDLERS = {
 }
 
 # Kinds that never touch the scene, or whose handler resets it first (extract's `import_asset`), skip
-# the worker's factory reset (it costs ~50 ms a job).
+# the worker's reset.
 SCENE_FREE_KINDS = {"ping", "extract"}
 
 # The `selftest` kind (sleep, allocate, crash on demand) exists only in workers started with this
@@ -139,9 +139,23 @@ class Handlers:
         return self._functions[kind]
 
 
+_factory_reset_done = False
+
+
 def reset_blender(bpy) -> None:
-    """An empty factory scene, so that nothing of the previous asset (or a half-failed import) leaks."""
-    bpy.ops.wm.read_factory_settings(use_empty=True)
+    """An empty scene of Blender's built-in startup file, so that nothing of the previous asset (or a
+    half-failed import) leaks.
+
+    The first reset of a process loads factory settings whole: preferences and add-ons too. Later ones
+    reload only the built-in startup file, with the preferences kept: no asset changes them (no code
+    from an asset runs), and re-registering every add-on is most of a factory reset's cost.
+    """
+    global _factory_reset_done
+    if _factory_reset_done:
+        bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
+    else:
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        _factory_reset_done = True
     # Off by default today; set after every reset so that no Python from an asset ever runs.
     bpy.context.preferences.filepaths.use_scripts_auto_execute = False
 
