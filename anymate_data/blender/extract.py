@@ -50,11 +50,10 @@ from anymate_data.blender.importers import ImportedAsset, import_asset
 from anymate_data.blender.poses import (
     ArmatureAction,
     armature_actions,
-    go_to_frame,
     parts_hidden,
-    posed,
     read_frame,
     skinning_matrices,
+    visit_frames,
 )
 from anymate_data.blender.scene import (
     RestGeometry,
@@ -328,11 +327,7 @@ def sample_poses(
     # Meshes need not deform, nor be evaluated at all, while only bone matrices are read.
     with armature_modifiers(scene_rig, enabled=False), parts_hidden(scene_rig):
         for animation in animations:
-            frames = []
-            with posed(scene_rig, animation):
-                for frame in animation.frames:
-                    go_to_frame(scene, frame)
-                    frames.append(read_frame(scene_rig))
+            frames = [read_frame(scene_rig) for _ in visit_frames(scene, scene_rig, animation)]
             world, representable = skinning_matrices(scene_rig, frames)
             all_representable &= representable
             matrices = to_normalized @ world[:, kept] @ from_normalized
