@@ -135,11 +135,15 @@ def _gltf_verdict(path: Path, data: bytes, asset_root: Path) -> tuple[str | None
     from anymate_data.formats.references import resolve_reference
 
     document = parse_gltf_document(data)
-    _check_gltf_extensions(document)
     nodes = _entries(document, "nodes")
     if not nodes:
         raise Unknown("no node: the importer makes no object")
     parents = _gltf_parents(document, nodes)
+    mesh_nodes = [i for i, node in enumerate(nodes) if "mesh" in node]
+    # The structure decides first (cheap, and it ends most rigged files); every other check, and the
+    # values, are read only for a file about to be decided.
+    reason, detail = _gltf_rig_verdict(document, nodes, parents, mesh_nodes)
+    _check_gltf_extensions(document)
     _check_gltf_scenes(document, len(nodes))
     lengths = sum(_int_at(buffer, "byteLength", 0) for buffer in _entries(document, "buffers"))
     if lengths > MAX_BYTES:
@@ -148,12 +152,8 @@ def _gltf_verdict(path: Path, data: bytes, asset_root: Path) -> tuple[str | None
     buffers = BufferSource(document, glb_binary_chunk(data) if data[:4] == GLB_MAGIC else None,
                            lambda uri: resolve_reference(uri, folder, asset_root))
 
-    mesh_nodes = [i for i, node in enumerate(nodes) if "mesh" in node]
     for i in mesh_nodes:
         _check_gltf_primitives(document, nodes[i]["mesh"])
-    # The structure decides first (cheap, and it ends most rigged files); the values are read only for
-    # a file about to be decided.
-    reason, detail = _gltf_rig_verdict(document, nodes, parents, mesh_nodes)
 
     def readable(index) -> np.ndarray:
         values = read_accessor(document, index, buffers)

@@ -27,6 +27,7 @@ against the dataclass when the record is written.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import types
 import typing
@@ -89,9 +90,15 @@ def arrow_type(hint) -> pa.DataType:
     raise TypeError(f"a Details field cannot be {hint!r}")
 
 
+@functools.cache
+def field_hints(cls: type) -> dict[str, Any]:
+    """The resolved field types of dataclass `cls` (resolving them is slow, and every record needs them)."""
+    return typing.get_type_hints(cls)
+
+
 def details_type(cls: type) -> pa.StructType:
     """The Arrow struct of a `Details` dataclass, field by field."""
-    hints = typing.get_type_hints(cls)
+    hints = field_hints(cls)
     return pa.struct([pa.field(f.name, arrow_type(hints[f.name])) for f in dataclasses.fields(cls)])
 
 
@@ -117,7 +124,7 @@ def details_from_dict(cls: type, data: dict) -> Any:
     unknown = sorted(set(data) - names)
     if unknown:
         raise TypeError(f"{cls.__name__} has no field {', '.join(unknown)}")
-    hints = typing.get_type_hints(cls)
+    hints = field_hints(cls)
     return cls(**{k: _convert(hints[k], v) for k, v in data.items()})
 
 
