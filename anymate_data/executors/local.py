@@ -76,9 +76,10 @@ def run_tasks_local(stage: Stage, run: RunDir, config: Config, tasks: list[Task]
             bar.update(len(task.items))
 
         if config.run.workers == 1 or len(tasks) <= 1:
+            config_dict = config.to_dict()
             try:
                 for task in tasks:
-                    done(execute_task(stage, str(run.root), config.to_dict(), task), task)
+                    done(execute_task(stage, str(run.root), config_dict, task), task)
             finally:
                 close_open_resources()
             return summaries
@@ -98,7 +99,8 @@ def run_tasks_local(stage: Stage, run: RunDir, config: Config, tasks: list[Task]
 def _run_threads(stage, run, config, tasks, done) -> None:
     """Run tasks on `run.workers` threads sharing the stage's resources (its worker pool)."""
     with ThreadPoolExecutor(max_workers=config.run.workers, thread_name_prefix=stage.name) as pool:
-        futures = {pool.submit(execute_task, stage, str(run.root), config.to_dict(), t): t for t in tasks}
+        config_dict = config.to_dict()
+        futures = {pool.submit(execute_task, stage, str(run.root), config_dict, t): t for t in tasks}
         try:
             for future in as_completed(futures):
                 done(future.result(), futures[future])
