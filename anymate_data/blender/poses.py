@@ -195,10 +195,11 @@ def visit_frames(scene: bpy.types.Scene, rig: SceneRig, animation: ArmatureActio
     Blender's animation system costs most of a frame change: it resolves and evaluates every F-curve
     of the action each time. When the action only keys transform channels (`DirectChannels`), the
     values are worked out for all frames first and written straight into the channels, and the frame
-    change evaluates the pose alone. The values are Blender's own: at a frame where an F-curve has a
-    key, that key's value (Blender's evaluation returns it there), elsewhere `FCurve.evaluate` at the
-    frame's evaluation time. tests/test_poses_direct.py compares the matrices with those of the
-    action itself, assigned and evaluated by Blender.
+    change evaluates the pose alone. The values are Blender's own: on a key, that key's value (what
+    Blender's evaluation returns there); between linear or constant keys and beyond the ends, its
+    float32 arithmetic (`straight_values`); elsewhere `FCurve.evaluate` at the frame's evaluation
+    time. tests/test_poses_direct.py compares the matrices with those of the action itself, assigned
+    and evaluated by Blender; docs/POSES.md states the rule.
     """
     with posed(rig, animation):
         direct = DirectChannels.of(animation)
@@ -259,8 +260,8 @@ class DirectChannels:
 
         That requires one layer and strip; F-curves that each key a component of a pose bone's or the
         armature object's transform (of two on one component, the later is what Blender leaves), with
-        constant extrapolation, no modifiers, not muted, with finite keys; no constraints on the armatures or their bones; and no drivers
-        anywhere (they could read the frame, or the bones).
+        constant extrapolation, no modifiers, not muted, with finite keys; no constraints on the
+        armatures or their bones; and no drivers anywhere (they could read the frame, or the bones).
         """
         action = animation.action
         if len(action.layers) > 1 or any(len(layer.strips) > 1 for layer in action.layers) or _scene_has_drivers():
