@@ -11,6 +11,7 @@ constant channels and an animated armature object.
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import numpy as np
@@ -135,10 +136,12 @@ def note_direct_path(monkeypatch):
     DIRECT_TAKEN.clear()
 
 
-def frames_read(scene, rig, animations, direct: bool) -> tuple[list, int]:
-    """read_frame at every keyframe of every action; and how many actions took the direct path."""
+def frames_read(scene, rig, animations, direct: bool, hide: bool = True) -> tuple[list, int]:
+    """read_frame at every keyframe of every action; and how many actions took the direct path.
+    With `hide` false, every object stays in the depsgraph."""
     read, direct_count = [], 0
-    with armature_modifiers(rig, enabled=False), poses.parts_hidden(rig):
+    hidden = poses.unread_objects_hidden(rig) if hide else contextlib.nullcontext()
+    with armature_modifiers(rig, enabled=False), hidden:
         for animation in animations:
             if direct:
                 read.append([poses.read_frame(rig) for _ in poses.visit_frames(scene, rig, animation)])
@@ -251,3 +254,58 @@ def test_drivers_leave_posing_to_blender():
         driver.expression = "1.0 + frame / 100"
 
     assert compare_paths(build=lambda: keyed_rig(driven)) == 0
+
+
+# ---- objects no bone matrix depends on are out of the depsgraph while poses are read ---------------
+
+
+def empty(name: str):
+    obj = bpy.data.objects.new(name, None)
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
+
+
+def rig_among_bystanders(constrained: bool = False) -> None:
+    """keyed_rig under an empty, with an empty on its tip bone (as glTF leaves on leaf bones) and a
+    camera; with `constrained`, the camera tracks the tip's empty."""
+    keyed_rig()
+    armature = bpy.data.objects["Rig"]
+    armature.parent = empty("Holder")
+    tip_end = empty("TipEnd")
+    tip_end.parent, tip_end.parent_type, tip_end.parent_bone = armature, "BONE", "tip"
+    camera = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    bpy.context.scene.collection.objects.link(camera)
+    if constrained:
+        camera.constraints.new("TRACK_TO").target = tip_end
+
+
+def hidden_while_reading(rig) -> set[str]:
+    with poses.unread_objects_hidden(rig):
+        hidden = {obj.name for obj in bpy.context.scene.objects if obj.hide_viewport}
+    assert not any(obj.hide_viewport for obj in bpy.context.scene.objects)  # all back as they were
+    return hidden
+
+
+def test_objects_no_bone_depends_on_are_hidden_while_poses_are_read():
+    _, rig, _ = prepared_scene(build=rig_among_bystanders)
+    assert hidden_while_reading(rig) == {"TipEnd", "Camera", "Body"}  # not the armature, nor its parent
+
+
+def test_with_a_constraint_in_the_scene_only_mesh_parts_are_hidden():
+    _, rig, _ = prepared_scene(build=lambda: rig_among_bystanders(constrained=True))
+    assert hidden_while_reading(rig) == {"Body"}
+
+
+@pytest.mark.parametrize("name", ["quaternius_Horse.glb", "quaternius_Spider.glb", None])
+def test_hiding_what_no_bone_depends_on_changes_no_matrix(name):
+    path = None if name is None else REAL_ASSETS / name
+    if path is not None and not path.is_file():
+        pytest.skip(f"{path} is not present")
+    build = rig_among_bystanders if path is None else None
+    expected, _ = frames_read(*prepared_scene(path, build), direct=False, hide=False)  # Blender, all objects in
+    got, _ = frames_read(*prepared_scene(path, build), direct=True)
+    assert sum(len(action) for action in expected) > 0
+    assert_same_frames(expected, got)
+    if path is not None:  # the importer hung empties on its leaf bones: those were out
+        _, rig, _ = prepared_scene(path)
+        assert any(bpy.data.objects[name].type == "EMPTY" for name in hidden_while_reading(rig))

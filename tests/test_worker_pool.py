@@ -9,6 +9,7 @@ process lifetimes make their own.
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import random
 import shutil
@@ -336,6 +337,45 @@ def test_closing_the_pool_kills_running_jobs_and_leaves_no_child_processes():
     assert all(not live_session_members(pid) for pid in workers)
     with pytest.raises(WorkerClosed):
         pool.run("ping")
+
+
+@pytest.mark.blender
+@pytest.mark.timeout(120)
+def test_a_jobs_cyclic_garbage_is_collected_after_it_and_what_survives_is_frozen(pool):
+    pool.run("selftest", {"cycle": True})
+    later = pool.run("selftest", {})
+    assert later.ok and later.worker_pid == pool.run("ping", {}).worker_pid
+    assert later.result["cycles_alive"] == 0  # collected before anything was frozen
+    assert later.result["frozen_objects"] > 10_000  # bpy's modules, not traversed by later collections
+
+
+@pytest.mark.blender
+@pytest.mark.timeout(120)
+def test_a_worker_whose_requests_end_exits_by_itself_after_its_jobs(tmp_path):
+    # The path a worker takes when its supervisor closes the pipe instead of killing it. With objects
+    # still frozen, Blender's exit hangs once a class has been defined (the extract handler's modules).
+    from anymate_data.workers.pool import worker_command, worker_env
+
+    config = selftest_config()
+    worker = subprocess.Popen(worker_command(config), cwd=tmp_path, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                              stderr=subprocess.DEVNULL, env=worker_env(tmp_path, config.extra_env),
+                              start_new_session=True)
+    try:
+        missing = str(tmp_path / "missing.glb")
+        for number, kind in enumerate(["ping", "extract", "selftest"]):
+            params = {"path": missing, "asset_root": str(tmp_path), "out": str(tmp_path / "rig.npz")}
+            request = {"job": str(number), "kind": kind, "params": params if kind == "extract" else {}}
+            worker.stdin.write(json.dumps(request).encode() + b"\n")
+            worker.stdin.flush()
+            reply = json.loads(worker.stdout.readline())
+            assert reply["job"] == str(number) and reply["status"] == ("failed" if kind == "extract" else "ok")
+        worker.stdin.close()
+        assert worker.wait(timeout=30) == 0
+    finally:
+        if worker.poll() is None:
+            os.killpg(worker.pid, signal.SIGKILL)
+            worker.wait()
+        worker.stdout.close()
 
 
 ORPHANING_SUPERVISOR = """

@@ -50,7 +50,7 @@ from anymate_data.blender.importers import ImportedAsset, import_asset
 from anymate_data.blender.poses import (
     ArmatureAction,
     armature_actions,
-    parts_hidden,
+    unread_objects_hidden,
     read_frame,
     skinning_matrices,
     visit_frames,
@@ -325,7 +325,7 @@ def sample_poses(
     poses, pose_action, pose_frame, moving = [], [], [], []
     all_representable = True
     # Meshes need not deform, nor be evaluated at all, while only bone matrices are read.
-    with armature_modifiers(scene_rig, enabled=False), parts_hidden(scene_rig):
+    with armature_modifiers(scene_rig, enabled=False), unread_objects_hidden(scene_rig):
         for animation in animations:
             frames = [read_frame(scene_rig) for _ in visit_frames(scene, scene_rig, animation)]
             world, representable = skinning_matrices(scene_rig, frames)

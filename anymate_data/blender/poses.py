@@ -493,20 +493,39 @@ def _part_motions(rig: SceneRig, armature: ArmaturePart, world: np.ndarray) -> l
 
 
 @contextlib.contextmanager
-def parts_hidden(rig: SceneRig) -> Iterator[None]:
-    """Take the mesh parts out of the depsgraph while only bone matrices are read.
+def unread_objects_hidden(rig: SceneRig) -> Iterator[None]:
+    """Take the objects that no bone matrix depends on out of the depsgraph while those are read.
 
     Evaluating a 12k-vertex mesh doubled the cost of a frame change even with its Armature modifier
-    off. Parts whose object motion only the depsgraph knows stay in, and so do parts with children.
+    off, and the empties a glTF file hangs on its leaf bones cost about as much as the bones. Kept in:
+    the armatures, the parts whose object motion only the depsgraph knows, and their ancestors. Where
+    a constraint or a driver could read any other object, only mesh parts read by nothing (no
+    evaluation needed, no children) are taken out.
     """
-    hidden = [part.obj for part in rig.parts if not part.needs_evaluation and not part.obj.children]
+    scene_objects = list(bpy.context.scene.objects)
+    if _scene_has_constraints(scene_objects) or _scene_has_drivers():
+        hidden = [part.obj for part in rig.parts if not part.needs_evaluation and not part.obj.children]
+    else:
+        needed = {armature.obj.name for armature in rig.armatures}
+        needed.update(part.obj.name for part in rig.parts if part.needs_evaluation)
+        for obj in [obj for obj in scene_objects if obj.name in needed]:
+            while obj.parent is not None:
+                obj = obj.parent
+                needed.add(obj.name)
+        hidden = [obj for obj in scene_objects if obj.name not in needed]
+    before = [obj.hide_viewport for obj in hidden]
     for obj in hidden:
         obj.hide_viewport = True
     try:
         yield
     finally:
-        for obj in hidden:
-            obj.hide_viewport = False
+        for obj, hide in zip(hidden, before):
+            obj.hide_viewport = hide
+
+
+def _scene_has_constraints(objects) -> bool:
+    return any(obj.constraints for obj in objects) or any(
+        bone.constraints for obj in objects if obj.type == "ARMATURE" for bone in obj.pose.bones)
 
 
 def evaluated_world_vertices(rig: SceneRig) -> np.ndarray:

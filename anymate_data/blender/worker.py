@@ -19,6 +19,7 @@ Before the first job fds 1 and 2 go to the stderr the supervisor gave us, so tha
 from __future__ import annotations
 
 import ctypes
+import gc
 import importlib
 import json
 import os
@@ -29,6 +30,7 @@ import sys
 import threading
 import time
 import traceback
+import weakref
 
 from anymate_data.errors import AssetOutcome
 
@@ -195,6 +197,18 @@ def run_job(request: dict, bpy, handlers: Handlers, streams: ProtocolStreams) ->
             "result": result, "seconds": time.perf_counter() - started}
 
 
+def settle_garbage() -> None:
+    """Collect a job's cyclic garbage, then exempt what survives from later collections.
+
+    What outlives a job is nearly all long-lived: bpy's and the importers' modules, caches. Python's
+    full collections would otherwise traverse all of it again and again during every import (a tenth
+    of a job's time); frozen, it is never traversed, and a job's own garbage is collected here, after
+    its reply has gone. Frozen objects are still freed when nothing refers to them.
+    """
+    gc.collect()
+    gc.freeze()
+
+
 def serve(bpy, handlers: Handlers, streams: ProtocolStreams) -> None:
     """Answer requests until the supervisor closes our stdin."""
     for line in streams.requests:
@@ -207,6 +221,7 @@ def serve(bpy, handlers: Handlers, streams: ProtocolStreams) -> None:
                           "error": str(exc), "result": {}, "seconds": 0.0})
             continue
         streams.send(run_job(request, bpy, handlers, streams))
+        settle_garbage()
 
 
 def main() -> None:
@@ -219,6 +234,7 @@ def main() -> None:
     serve(bpy, handlers, streams)
     # EOF on requests: the supervisor is gone (it kills us rather than closing the pipe when it is not).
     remove_private_dir()
+    gc.unfreeze()  # with objects still frozen, Blender's exit hangs (seen once a class was defined)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -248,6 +264,8 @@ def selftest_job(params: dict) -> dict:
     import_fbx: str      import that file with Blender's own FBX importer (untrusted-file behaviour)
     raise: str           AssetDropped | AssetFailed (with `reason`) | ValueError | SystemExit
     signal: str          send ourselves that signal (SIGSEGV, SIGKILL, ...)
+    cycle: bool          leave a reference cycle behind as garbage (the result of a later job says
+                         whether it is still alive)
     """
     started_at = time.time()  # wall clock, comparable across processes: tests check overlaps
     if "print" in params:
@@ -275,11 +293,24 @@ def selftest_job(params: dict) -> dict:
     if "signal" in params:
         os.kill(os.getpid(), signal.Signals[params["signal"]])
         time.sleep(5)  # a handled or ignored signal falls through to a timeout, never to "ok"
+    if params.get("cycle"):
+        garbage = _Cycle()
+        garbage.self = garbage
+        _CYCLES_LEFT.append(weakref.ref(garbage))
+        del garbage
     import numpy  # the tests check which numpy.py this is
 
-    return {"pid": os.getpid(), "cwd": os.getcwd(), "isolated": bool(sys.flags.isolated),
+    return {"cycles_alive": sum(ref() is not None for ref in _CYCLES_LEFT), "frozen_objects": gc.get_freeze_count(),
+            "pid": os.getpid(), "cwd": os.getcwd(), "isolated": bool(sys.flags.isolated),
             "numpy_file": numpy.__file__, "allocated_mb": len(held) * ALLOCATION_CHUNK_MB,
             "started_at": started_at, "ended_at": time.time()}
+
+
+class _Cycle:
+    """An object that can be weakly referenced and hold itself."""
+
+
+_CYCLES_LEFT: list = []  # weak references to the garbage that `cycle` jobs left
 
 
 def _raise_on_demand(name: str, reason: str, message: str) -> None:

@@ -3,7 +3,8 @@
 A stage whose work happens in worker processes of its own (`Stage.waits_on_workers`: extract, whose
 Blender workers handle the untrusted assets) runs its tasks on threads of this process, which only
 supervise those workers: no process pool sits between the supervisor and Blender, and nothing has to
-start before the first worker does. Other stages (numpy work: measure, shard) run on a process pool.
+start before the first worker does. There are more threads than workers, so that a worker never waits
+while its supervisor writes records. Other stages (numpy work: measure, shard) run on a process pool.
 A pool process that dies anyway (the machine's OOM killer, a bug) breaks the pool: the executor starts
 a new pool and resubmits the tasks that had not finished; their journals keep what they already did.
 """
@@ -33,6 +34,8 @@ POOL_RESTARTS = 2
 # pool started after a progress bar (objaverse's too) would then have to spawn instead of fork
 # (`_map_context`). Off for every tqdm bar of the process.
 tqdm.monitor_interval = 0
+#: Supervising threads per worker of a stage that waits on workers (`_run_threads`).
+SUPERVISORS_PER_WORKER = 2
 #: Jobs in flight per process in `ordered_map`: enough to keep each busy, few enough to bound memory.
 JOBS_IN_FLIGHT_PER_WORKER = 4
 
@@ -75,6 +78,9 @@ def run_tasks_local(stage: Stage, run: RunDir, config: Config, tasks: list[Task]
             bar.set_postfix({k: counts[k] for k in ("ok", "dropped", "failed")}, refresh=False)
             bar.update(len(task.items))
 
+        if stage.waits_on_workers and len(tasks) > 1:
+            _run_threads(stage, run, config, tasks, done)
+            return summaries
         if config.run.workers == 1 or len(tasks) <= 1:
             config_dict = config.to_dict()
             try:
@@ -84,9 +90,6 @@ def run_tasks_local(stage: Stage, run: RunDir, config: Config, tasks: list[Task]
                 close_open_resources()
             return summaries
 
-        if stage.waits_on_workers:
-            _run_threads(stage, run, config, tasks, done)
-            return summaries
         remaining = list(tasks)
         for _ in range(POOL_RESTARTS + 1):
             remaining = _run_pool(stage, run, config, remaining, done)
@@ -97,8 +100,13 @@ def run_tasks_local(stage: Stage, run: RunDir, config: Config, tasks: list[Task]
 
 
 def _run_threads(stage, run, config, tasks, done) -> None:
-    """Run tasks on `run.workers` threads sharing the stage's resources (its worker pool)."""
-    with ThreadPoolExecutor(max_workers=config.run.workers, thread_name_prefix=stage.name) as pool:
+    """Run tasks on threads sharing the stage's resources (its pool of `run.workers` workers).
+
+    Twice as many threads as workers: while one thread writes the records of the asset its worker
+    just finished, or pre-screens its next file, another's job keeps that worker busy.
+    """
+    threads = SUPERVISORS_PER_WORKER * config.run.workers
+    with ThreadPoolExecutor(max_workers=threads, thread_name_prefix=stage.name) as pool:
         config_dict = config.to_dict()
         futures = {pool.submit(execute_task, stage, str(run.root), config_dict, t): t for t in tasks}
         try:

@@ -1,9 +1,8 @@
 """extract: Blender workers turn each registered source file into a rig record (anymate_data/rig.py).
 
-Each of the executor's `run.workers` threads (processes on Ray) supervises one persistent Blender
-worker (anymate_data/workers/pool.py) that imports bpy once and handles many assets; the supervisor
-enforces the per-asset timeout and the
-worker's memory cap and replaces a worker that crashes. The rig is written by the worker itself,
+The executor's threads (processes on Ray) share `run.workers` persistent Blender workers
+(anymate_data/workers/pool.py), each of which imports bpy once and handles many assets; the supervisor
+enforces the per-asset timeout and the worker's memory cap and replaces a worker that crashes. The rig is written by the worker itself,
 atomically, to `stages/extract/outputs/<id[:2]>/<id>.npz`.
 
 With `extract.prescreen` (default on) the supervisor first asks `anymate_data.formats.prescreen`
@@ -125,8 +124,8 @@ class ExtractStage(Stage):
     def open(self, run: RunDir, config: Config):
         from anymate_data.workers.pool import WorkerPool
 
-        # As many Blender workers as threads of this process run the stage's tasks: one per executor
-        # process, or `run.workers` when the local executor runs the tasks on threads.
+        # One Blender worker per executor process on Ray; `run.workers` for the local executor, whose
+        # threads (more than workers) share them.
         return WorkerPool(config.run.workers, worker_config(config))
 
     def close(self, pool) -> None:
