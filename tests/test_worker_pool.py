@@ -378,6 +378,32 @@ def test_a_worker_whose_requests_end_exits_by_itself_after_its_jobs(tmp_path):
         worker.stdout.close()
 
 
+@pytest.mark.blender
+@pytest.mark.timeout(180)
+def test_pinned_workers_each_hold_to_a_cpu_of_their_own():
+    allowed = sorted(os.sched_getaffinity(0))
+    size = min(2, len(allowed))
+    with WorkerPool(size, selftest_config(pin_cpus=True)) as pinned:
+        barrier = threading.Barrier(size)
+        results = []
+
+        def job():
+            barrier.wait()  # both jobs at once: two workers
+            results.append(pinned.run("selftest", {"sleep_s": 1.0}))
+
+        threads = [threading.Thread(target=job) for _ in range(size)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+    assert len({job.worker_pid for job in results}) == size
+    held = [job.result["cpus"] for job in results]
+    assert all(len(cpus) == 1 and cpus[0] in allowed for cpus in held)
+    assert len({cpus[0] for cpus in held}) == size
+    with WorkerPool(1, selftest_config()) as free:
+        assert free.run("selftest", {}).result["cpus"] == allowed  # not pinned unless asked
+
+
 ORPHANING_SUPERVISOR = """
 import sys, time
 from anymate_data.workers.pool import WorkerConfig, WorkerPool

@@ -52,6 +52,7 @@ SELFTEST_ENV = "ANYMATE_WORKER_SELFTEST"
 # removes it; when the supervisor itself died, we do.
 PRIVATE_DIR_ENV = "ANYMATE_WORKER_DIR"
 PRIVATE_DIR_PREFIX = "anymate-worker-"
+CPU_ENV = "ANYMATE_WORKER_CPU"  # the CPU to hold to, when the supervisor pins its workers
 
 TRACEBACK_FRAMES = 8
 PARENT_CHECK_INTERVAL_S = 0.5
@@ -224,7 +225,15 @@ def serve(bpy, handlers: Handlers, streams: ProtocolStreams) -> None:
         settle_garbage()
 
 
+def hold_to_cpu() -> None:
+    """Bind this process, and so every thread it starts later, to the CPU the supervisor chose."""
+    cpu = os.environ.get(CPU_ENV)
+    if cpu is not None and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {int(cpu)})
+
+
 def main() -> None:
+    hold_to_cpu()
     streams = ProtocolStreams()
     exit_when_orphaned()
     import bpy  # after the fd moves: whatever Blender prints while starting must not reach the protocol
@@ -301,6 +310,7 @@ def selftest_job(params: dict) -> dict:
     import numpy  # the tests check which numpy.py this is
 
     return {"cycles_alive": sum(ref() is not None for ref in _CYCLES_LEFT), "frozen_objects": gc.get_freeze_count(),
+            "cpus": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
             "pid": os.getpid(), "cwd": os.getcwd(), "isolated": bool(sys.flags.isolated),
             "numpy_file": numpy.__file__, "allocated_mb": len(held) * ALLOCATION_CHUNK_MB,
             "started_at": started_at, "ended_at": time.time()}

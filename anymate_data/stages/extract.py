@@ -92,6 +92,8 @@ def worker_config(config: Config):
         timeout_s=config.extract.timeout_s,
         memory_limit_mb=config.extract.memory_limit_mb,
         recycle_after=config.extract.recycle_after,
+        # The local executor's workers share this process's CPUs; Ray places its processes itself.
+        pin_cpus=config.run.executor == "local",
     )
 
 

@@ -51,6 +51,7 @@ WORKER_MODULE = "anymate_data.blender.worker"
 # import anymate_data.blender).
 PRIVATE_DIR_ENV = "ANYMATE_WORKER_DIR"
 PRIVATE_DIR_PREFIX = "anymate-worker-"
+CPU_ENV = "ANYMATE_WORKER_CPU"
 WORKER_PID_FILE = "worker.pid"  # in the private dir: which process the dir belongs to
 STATUSES = ("ok", "dropped", "failed")
 LOG_TAIL_BYTES = 4096
@@ -76,6 +77,9 @@ class WorkerConfig:
     hash_seed: int | None = None
     crash_retries: int = 0  # pool only: rerun a job that crashed its worker on a fresh worker
     poll_interval_s: float = 0.05  # memory and liveness checks while a job runs
+    # Pool only: each worker on a CPU of its own (least used first). One process spreading Blender's
+    # threads over both cores of a 2-core machine ran its jobs slower than when held to one core.
+    pin_cpus: bool = False
 
 
 @dataclass(frozen=True)
@@ -123,7 +127,8 @@ def worker_command(config: WorkerConfig) -> list[str]:
     return [config.python, "-s", "-P", "-m", WORKER_MODULE]
 
 
-def worker_env(private_dir: Path, extra_env: Mapping[str, str], hash_seed: int | None = None) -> dict[str, str]:
+def worker_env(private_dir: Path, extra_env: Mapping[str, str], hash_seed: int | None = None,
+               cpu: int | None = None) -> dict[str, str]:
     """A minimal environment: nothing of the caller's leaks in (HOME points at the private dir, so no
     user Blender config or startup scripts are read either)."""
     env = {
@@ -140,6 +145,8 @@ def worker_env(private_dir: Path, extra_env: Mapping[str, str], hash_seed: int |
     env.update(extra_env)
     if hash_seed is not None:
         env["PYTHONHASHSEED"] = str(hash_seed)
+    if cpu is not None:
+        env[CPU_ENV] = str(cpu)  # the worker binds itself to it before it starts a thread
     return env
 
 
@@ -177,8 +184,9 @@ def _process_runs(pid: int) -> bool:
 class BlenderWorker:
     """One worker process. `run` serves one job at a time; `close` may be called from any thread."""
 
-    def __init__(self, config: WorkerConfig | None = None):
+    def __init__(self, config: WorkerConfig | None = None, cpu: int | None = None):
         self.config = config or WorkerConfig()
+        self.cpu = cpu  # the CPU the process holds itself to; None: any
         self.pid: int | None = None
         self.blender_version: str | None = None
         self.start_seconds: float | None = None
@@ -219,7 +227,7 @@ class BlenderWorker:
                         cwd=self._private_dir,  # never the caller's folder: it may hold planted modules
                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=stderr,
                         start_new_session=True,  # its own process group and session: killed as a unit
-                        env=worker_env(self._private_dir, self.config.extra_env, self.config.hash_seed),
+                        env=worker_env(self._private_dir, self.config.extra_env, self.config.hash_seed, self.cpu),
                     )
             except OSError as exc:
                 self._remove_private_dir()
@@ -509,10 +517,10 @@ class WorkerPool:
     def _start_worker(self) -> BlenderWorker:
         failures = []
         for _ in range(START_ATTEMPTS):
-            worker = BlenderWorker(self.config)
             with self._condition:
                 if self._closed:
                     raise WorkerClosed("the worker pool is closed")
+                worker = BlenderWorker(self.config, self._free_cpu())
                 self._workers.add(worker)
             try:
                 worker.start()
@@ -528,6 +536,13 @@ class WorkerPool:
             return worker
         raise WorkerStartError(f"could not start a Blender worker in {START_ATTEMPTS} attempts: "
                                + " | ".join(failures))
+
+    def _free_cpu(self) -> int | None:
+        """With `pin_cpus`, the CPU (of those this process may use) that the fewest workers hold."""
+        if not self.config.pin_cpus or not hasattr(os, "sched_getaffinity"):
+            return None
+        held = [worker.cpu for worker in self._workers]
+        return min(sorted(os.sched_getaffinity(0)), key=held.count)
 
     def _release(self, worker: BlenderWorker) -> None:
         reusable = worker.alive and worker.jobs_done < self.config.recycle_after
