@@ -506,12 +506,11 @@ def unread_objects_hidden(rig: SceneRig) -> Iterator[None]:
     if _scene_has_constraints(scene_objects) or _scene_has_drivers():
         hidden = [part.obj for part in rig.parts if not part.needs_evaluation and not part.obj.children]
     else:
-        needed = {armature.obj.name for armature in rig.armatures}
-        needed.update(part.obj.name for part in rig.parts if part.needs_evaluation)
-        for obj in [obj for obj in scene_objects if obj.name in needed]:
-            while obj.parent is not None:
-                obj = obj.parent
+        needed = set()
+        for obj in [armature.obj for armature in rig.armatures] + [p.obj for p in rig.parts if p.needs_evaluation]:
+            while obj is not None:  # it, and the chain of its parents
                 needed.add(obj.name)
+                obj = obj.parent
         hidden = [obj for obj in scene_objects if obj.name not in needed]
     before = [obj.hide_viewport for obj in hidden]
     for obj in hidden:

@@ -2,8 +2,8 @@
 
 The executor's threads (processes on Ray) share `run.workers` persistent Blender workers
 (anymate_data/workers/pool.py), each of which imports bpy once and handles many assets; the supervisor
-enforces the per-asset timeout and the worker's memory cap and replaces a worker that crashes. The rig is written by the worker itself,
-atomically, to `stages/extract/outputs/<id[:2]>/<id>.npz`.
+enforces the per-asset timeout and the worker's memory cap and replaces a worker that crashes. The
+rig is written by the worker itself, atomically, to `stages/extract/outputs/<id[:2]>/<id>.npz`.
 
 With `extract.prescreen` (default on) the supervisor first asks `anymate_data.formats.prescreen`
 whether the file certainly holds no skin; when it says so, and the pre-import checks that Blender's
