@@ -7,7 +7,7 @@ Each repeat runs, back to back:
 * **ours, 1 worker**: ``run_stage(ExtractStage(), run, config(workers=1), force=True)``: the real stage
   (task planning, the executor, one persistent Blender worker started by the supervisor, checks,
   import, scene -> rig, LBS fidelity check, rig written, records and markers), wall clock;
-* **ours, 2 workers**: the same with ``workers=2`` (a process pool of 2, one Blender worker each);
+* **ours, 2 workers**: the same with ``workers=2`` (two Blender workers, each on a CPU of its own);
 * **floor**: ``python -m benchmarks.blender_floor FILE...``: one process that imports bpy once and
   does only ``read_factory_settings(use_empty=True)`` + the importer call per file (same importer
   options as ours), wall clock from process start to exit;
@@ -16,16 +16,21 @@ Each repeat runs, back to back:
 * **ours on every third file** of the set, 1 and 2 workers: with the full set's times this gives the
   per-asset (marginal) cost, start-up cancelled out: ``(T1(n) - T1(k)) / (T2(n) - T2(k))``.
 
-Ratios are computed per repeat from these side-by-side runs.
+Each of our runs is split into its start-up (planning, and a first Blender worker starting: the same
+whatever the number of assets) and the work after it; the two-worker speedup is that of the work, and
+the start-up is reported on its own (and the whole wall clock's ratio too). Ratios are computed per
+repeat from these side-by-side runs.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 from benchmarks.common import (REPO, WORK, Sizes, bench_config, extract_sets, figure, ingested_run, ingested_sources,
@@ -35,22 +40,52 @@ from benchmarks.common import (REPO, WORK, Sizes, bench_config, extract_sets, fi
 SUBSET_FRACTION = 3
 
 
+@contextlib.contextmanager
+def worker_ready_times() -> Iterator[list[float]]:
+    """The `perf_counter` times at which Blender workers started in this process answered their first
+    ping (started by the local executor; Ray's workers start in other processes and are not seen)."""
+    from anymate_data.workers.pool import BlenderWorker
+
+    ready: list[float] = []
+    start = BlenderWorker.start
+
+    def timed_start(worker):
+        started = start(worker)
+        ready.append(time.perf_counter())
+        return started
+
+    BlenderWorker.start = timed_start
+    try:
+        yield ready
+    finally:
+        BlenderWorker.start = start
+
+
 def _ours(run, workers: int, config=None) -> dict:
-    """The extract stage on `run`, timed; `config` (default: `bench_config(workers)`) picks the executor."""
+    """The extract stage on `run`, timed; `config` (default: `bench_config(workers)`) picks the executor.
+
+    `startup_s` is the stage's start-up (planning, and the first Blender worker starting) when the
+    local executor ran it: from the call until a first worker was ready; `work_s` the rest of the wall
+    clock. With two workers both start at once, so the second one's lag is in `work_s`.
+    """
     from anymate_data.run.engine import run_stage
     from anymate_data.run.engine import read_stage_records
     from anymate_data.stages.extract import ExtractStage
 
     config = config or bench_config(workers)
-    started = time.perf_counter()
-    result = run_stage(ExtractStage(), run, config, force=True, quiet=True)
-    wall = time.perf_counter() - started
+    with worker_ready_times() as ready:
+        started = time.perf_counter()
+        result = run_stage(ExtractStage(), run, config, force=True, quiet=True)
+        wall = time.perf_counter() - started
+    startup = min(ready) - started if ready else None
     records = read_stage_records(run, "extract")
     expected = len(ingested_sources(run))
     if result.assets != expected or len(records) != expected or not expected:
         raise RuntimeError(f"extract in {run.root} handled {result.assets} of {expected} registered assets")
     return {
         "wall_s": wall,
+        "startup_s": startup,
+        "work_s": wall - startup if startup is not None else None,
         "assets": result.assets,
         "counts": result.counts,
         "job_s": sum(r.seconds or 0.0 for r in records),  # supervisor's request-to-reply time per asset
@@ -122,16 +157,18 @@ def measure_set(name: str, files: list[Path], repeats: int, per_asset_process_re
                                                       [x["wall_s"] for x in per_process]), "ratio", assets=name),
         "process_per_asset_vs_floor": figure(ratios([x["wall_s"] for x in per_process],
                                                     [x["loop_s"] for x in floor[:pairs]]), "ratio", assets=name),
-        "extract_2_workers_speedup": figure(ratios([x["wall_s"] for x in w1[:repeats]], [x["wall_s"] for x in w2]),
+        # The stage's work after its start-up (reported below), as the target asks.
+        "extract_2_workers_speedup": figure(ratios([x["work_s"] for x in w1[:repeats]], [x["work_s"] for x in w2]),
                                             "ratio", assets=name),
+        "extract_2_workers_speedup_with_startup": figure(
+            ratios([x["wall_s"] for x in w1[:repeats]], [x["wall_s"] for x in w2]), "ratio", assets=name),
+        "extract_startup_seconds_1_worker": figure([x["startup_s"] for x in w1[:repeats]], "s", assets=name),
+        "extract_startup_seconds_2_workers": figure([x["startup_s"] for x in w2], "s", assets=name),
         # (T1(n) - T1(k)) / (T2(n) - T2(k)): the speedup on the assets beyond the first k, start-up excluded.
         "extract_2_workers_speedup_marginal": figure(
             ratios([a["wall_s"] - b["wall_s"] for a, b in zip(w1[:repeats], w1_small)],
                    [a["wall_s"] - b["wall_s"] for a, b in zip(w2, w2_small)]), "ratio", assets=name,
             sizes=[subset, n]),
-        "extract_startup_seconds_1_worker": figure(
-            [b["wall_s"] - (a["wall_s"] - b["wall_s"]) / (n - subset) * subset for a, b in zip(w1[:repeats], w1_small)],
-            "s", assets=name),
         "extract_own_import_vs_floor_per_asset": figure(
             ratios([x["own_import_s"] for x in w1[:repeats]], [x["loop_s"] for x in floor]), "ratio", assets=name),
         "extract_assets_per_s_1_worker": figure([n / x["wall_s"] for x in w1[:repeats]], "assets/s", assets=name),

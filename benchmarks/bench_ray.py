@@ -10,7 +10,9 @@ synthetic assets), each ingested once into a run directory of its own. Each repe
   timed on its own; then the same ``run_stage`` with ``executor = "ray"`` (**cold**: the Ray worker
   processes and their Blender workers start inside it), then once more on the same cluster (**warm**:
   Ray keeps its worker processes and each keeps its Blender worker, so this is the steady state);
-  then ``ray.shutdown()``, and a wait until the Blender workers of that cluster have exited;
+  then ``ray.shutdown()``, and a wait until the Blender workers of that cluster have exited. The
+  two-worker speedup is the warm runs' (start-up excluded); cold - warm is the start-up, reported on
+  its own, and the cold runs' ratio too;
 * in full mode, **Ray on every third file** of the set, 1 and 2 workers, cold, a fresh cluster each:
   with the full set's times this gives the marginal speedup ``(T1(n) - T1(k)) / (T2(n) - T2(k))``, as
   bench_extract computes it.
@@ -125,8 +127,10 @@ def measure_set(name: str, files: list[Path], repeats: int, marginal: bool) -> d
     t1, t2 = [x["cold"]["wall_s"] for x in r1], [x["cold"]["wall_s"] for x in r2]
     t1w, t2w = [x["warm"]["wall_s"] for x in r1], [x["warm"]["wall_s"] for x in r2]
     figures = {
-        "extract_ray_2_workers_speedup": figure(ratios(t1, t2), "ratio", assets=name),
-        "extract_ray_2_workers_speedup_warm": figure(ratios(t1w, t2w), "ratio", assets=name),
+        # The warm runs: the Ray workers and their Blender workers already started (the start-up,
+        # cold - warm, is reported below), as the target asks.
+        "extract_ray_2_workers_speedup": figure(ratios(t1w, t2w), "ratio", assets=name),
+        "extract_ray_2_workers_speedup_with_startup": figure(ratios(t1, t2), "ratio", assets=name),
         "extract_ray_assets_per_s_1_worker": figure([n / t for t in t1], "assets/s", assets=name),
         "extract_ray_assets_per_s_2_workers": figure([n / t for t in t2], "assets/s", assets=name),
         "extract_ray_assets_per_s_1_worker_warm": figure([n / t for t in t1w], "assets/s", assets=name),
@@ -143,6 +147,7 @@ def measure_set(name: str, files: list[Path], repeats: int, marginal: bool) -> d
         "extract_ray_cluster_start_seconds_2_workers": figure([x["cluster_start_s"] for x in r2], "s", assets=name),
         # Cold minus warm: starting the Ray worker process and its Blender worker, inside the stage.
         "extract_ray_worker_startup_seconds_1_worker": figure([a - b for a, b in zip(t1, t1w)], "s", assets=name),
+        "extract_ray_worker_startup_seconds_2_workers": figure([a - b for a, b in zip(t2, t2w)], "s", assets=name),
     }
     if small:
         figures["extract_ray_2_workers_speedup_marginal"] = figure(

@@ -42,8 +42,8 @@ TARGETS = {
     "extract_vs_floor": ("<=", 1.25, "<= 1.25 (extraction costs at most 1.25x factory reset + import)"),
     "extract_vs_process_per_asset": ("<", 1.0, "< 1 (Blender started once per worker, not once per asset)"),
     "extract_prescreen_vs_import": ("<=", 0.05, "<= 0.05 (the pre-screen costs at most 5% of an import)"),
-    "extract_2_workers_speedup": (">=", 1.7, ">= 1.7 (two workers on a 2-core machine)"),
-    "extract_ray_2_workers_speedup": (">=", 1.7, ">= 1.7 (two workers on a 2-core machine)"),
+    "extract_2_workers_speedup": (">=", 1.7, ">= 1.7 (two workers on a 2-core machine, start-up apart)"),
+    "extract_ray_2_workers_speedup": (">=", 1.7, ">= 1.7 (two workers on a 2-core machine, start-up apart)"),
     "shard_vs_python_loop": (">=", 30.0, ">= 30x faster than a per-point Python loop"),
     "shard_vs_extract_per_asset": ("<", 1.0, "< 1 (shard never the bottleneck next to extraction)"),
     "pipeline_time_ratio_10x": ("<=", 11.0, "~10 = linear (met: <= 11)"),
@@ -53,12 +53,15 @@ TARGETS = {
 # Shown first in the summary, in this order (then every other figure, alphabetically).
 HEADLINE = ("fetch_select_seconds_10m_rows", "fetch_select_peak_rss_mb_10m_rows", "fetch_select_vs_row_loop_1m_rows",
             "extract_vs_floor", "extract_vs_floor_per_asset", "extract_vs_process_per_asset",
-            "extract_2_workers_speedup", "extract_2_workers_speedup_marginal", "extract_assets_per_s_1_worker", "extract_assets_per_s_2_workers",
+            "extract_2_workers_speedup", "extract_2_workers_speedup_with_startup", "extract_startup_seconds_1_worker",
+            "extract_startup_seconds_2_workers", "extract_2_workers_speedup_marginal", "extract_assets_per_s_1_worker", "extract_assets_per_s_2_workers",
             "filter_inside_seconds_per_asset", "filter_dedupe_seconds_at_scale", "shard_vs_python_loop",
             "sampling_vs_python_loop", "shard_vs_extract_per_asset", "shard_write_mb_per_s",
             "pipeline_time_ratio_10x", "pipeline_peak_memory_ratio_10x", "pipeline_largest_process_memory_ratio_10x",
             "loader_samples_per_s_workers_0", "model_step_seconds", "loader_batch_vs_step",
-            "extract_ray_2_workers_speedup", "extract_ray_2_workers_speedup_marginal", "extract_ray_vs_local_1_worker",
+            "extract_ray_2_workers_speedup", "extract_ray_2_workers_speedup_with_startup",
+            "extract_ray_worker_startup_seconds_1_worker", "extract_ray_worker_startup_seconds_2_workers",
+            "extract_ray_2_workers_speedup_marginal", "extract_ray_vs_local_1_worker",
             "extract_ray_assets_per_s_1_worker", "extract_ray_assets_per_s_2_workers")
 
 

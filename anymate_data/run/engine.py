@@ -150,8 +150,8 @@ _OPEN_RESOURCES: dict[tuple, Any] = {}
 _RESOURCES_LOCK = threading.Lock()  # the threads of one process share the stage's resources
 
 
-def _resources_for(stage: Stage, run: RunDir, config: Config) -> Any:
-    key = (stage.name, str(run.root), json.dumps(config.to_dict(), sort_keys=True, default=str))
+def _resources_for(stage: Stage, run: RunDir, config: Config, config_key: str | None = None) -> Any:
+    key = (stage.name, str(run.root), config_key or _config_key(config.to_dict()))
     with _RESOURCES_LOCK:
         if key not in _OPEN_RESOURCES:
             _OPEN_RESOURCES[key] = (stage, stage.open(run, config))
@@ -165,10 +165,28 @@ def close_open_resources() -> None:
             stage.close(resources)
 
 
+def _config_key(config_dict: dict) -> str:
+    return json.dumps(config_dict, sort_keys=True, default=str)
+
+
+_TASK_CONFIGS: dict[str, Config] = {}  # by `_config_key`: every task of a stage carries the same dict
+
+
+def _config_of(config_dict: dict, config_key: str) -> Config:
+    """The task's (frozen) config, built once per process and config."""
+    config = _TASK_CONFIGS.get(config_key)
+    if config is None:
+        if len(_TASK_CONFIGS) >= 8:
+            _TASK_CONFIGS.clear()
+        config = _TASK_CONFIGS[config_key] = config_from_dict(config_dict)
+    return config
+
+
 def execute_task(stage: Stage, run_root: str, config_dict: dict, task: Task) -> TaskSummary:
     """Run one task to completion, reusing whatever an earlier attempt finished."""
     run = RunDir(Path(run_root))
-    config = config_from_dict(config_dict)
+    config_key = _config_key(config_dict)
+    config = _config_of(config_dict, config_key)
     store = TaskStore(run.task_dir(stage.name, task.name))
     reusable = store.reusable_records()
     records: list[Record] = []
@@ -189,7 +207,7 @@ def execute_task(stage: Stage, run_root: str, config_dict: dict, task: Task) -> 
             )
         else:
             if resources is None:
-                resources = _resources_for(stage, run, config)
+                resources = _resources_for(stage, run, config, config_key)
             record = process_one(stage, item, run, config, resources)
             record.attempt = attempt
         store.journal(record)

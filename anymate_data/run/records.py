@@ -128,11 +128,23 @@ def details_from_dict(cls: type, data: dict) -> Any:
     return cls(**{k: _convert(hints[k], v) for k, v in data.items()})
 
 
+def plain(value: Any) -> Any:
+    """Dataclasses (nested ones too) as dicts of their fields. Unlike `dataclasses.asdict` it does not
+    deep-copy the leaves, which is most of the cost of writing a record."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, (list, tuple)):
+        return type(value)(plain(v) for v in value)
+    if isinstance(value, dict):
+        return {k: plain(v) for k, v in value.items()}
+    return value
+
+
 def details_dict(details: Any) -> dict | None:
     """A record's details as the plain dict it keeps: a `Details` dataclass becomes its fields."""
     if details is None or isinstance(details, dict):
         return details
-    return dataclasses.asdict(details)
+    return plain(details)
 
 
 @dataclasses.dataclass
@@ -162,9 +174,9 @@ class Record:
 
     def to_row(self, details: type | None = None) -> dict[str, Any]:
         """The record's row; with the stage's `Details` class, its details checked and completed by it."""
-        row = dataclasses.asdict(self)
+        row = plain(self)
         if details is not None and self.details is not None:
-            row["details"] = dataclasses.asdict(details_from_dict(details, self.details))
+            row["details"] = plain(details_from_dict(details, self.details))
         row["timings"] = json.dumps(self.timings, sort_keys=True)
         return row
 
