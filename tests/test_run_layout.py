@@ -229,3 +229,52 @@ def test_the_costliest_pending_tasks_start_first_and_complete_ones_are_left_out(
     execute_task(stage, str(run.root), config.to_dict(), done)
     _, again = plan_tasks(stage, run, config)
     assert [t.name for t in again] == [t.name for t in pending[1:]]
+
+
+class WaitingStage(Stage):
+    """A stage whose work would wait on workers: logs when its resources open, prestart, close, and
+    when it lists and processes its work."""
+
+    name = "ingest"  # no upstream stage to require
+    Details = Outer
+    waits_on_workers = True
+
+    def __init__(self, fail_listing=False):
+        self.events = []
+        self.fail_listing = fail_listing
+
+    def open(self, run, config):
+        self.events.append("open")
+        return "resources"
+
+    def prestart(self, resources):
+        self.events.append(f"prestart {resources}")
+
+    def close(self, resources):
+        self.events.append(f"close {resources}")
+
+    def work_items(self, run, config, upstream, decided):
+        self.events.append("list")
+        if self.fail_listing:
+            raise UserError("cannot list")
+        return [WorkItem(f"id{i}", f"h{i}") for i in range(3)]
+
+    def process(self, item, run, config, resources):
+        self.events.append(f"process with {resources}")
+        return Record(item.asset_id, self.name, "ok", output_hash=item.input_hash)
+
+
+def test_a_stage_that_waits_on_workers_readies_them_before_listing_its_work_and_closes_them_once(tmp_path):
+    from anymate_data.run.engine import run_stage
+
+    config = Config(run=dataclasses.replace(Config().run, task_buckets=2, workers=2))
+    stage = WaitingStage()
+    result = run_stage(stage, RunDir(tmp_path / "run"), config, quiet=True)
+    assert result.counts == {"ok": 3}
+    assert stage.events[:3] == ["open", "prestart resources", "list"]
+    assert stage.events[3:] == ["process with resources"] * 3 + ["close resources"]
+
+    failing = WaitingStage(fail_listing=True)
+    with pytest.raises(UserError, match="cannot list"):
+        run_stage(failing, RunDir(tmp_path / "other"), config, quiet=True)
+    assert failing.events == ["open", "prestart resources", "list", "close resources"]

@@ -483,3 +483,30 @@ def test_a_worker_slower_to_start_than_its_startup_timeout_is_an_error_of_the_po
           pytest.raises(WorkerStartError, match="timeout")):
         pool.run("ping")
     assert [child for child in children_of(os.getpid()) if child.pid not in before] == []
+
+
+def _live_children() -> set[int]:
+    return {c.pid for c in children_of(os.getpid()) if c.state != "Z"}
+
+
+def test_a_prestarted_worker_runs_before_any_job_and_serves_the_first_one():
+    before = _live_children()
+    with WorkerPool(1, selftest_config()) as warm:
+        warm.prestart()
+        assert wait_until(lambda: _live_children() - before, timeout_s=60)  # with no job asked for
+        started = _live_children() - before
+        job = warm.run("selftest", {})
+        assert job.ok and {job.worker_pid} == started
+        assert _live_children() - before == started  # no second worker
+
+
+def test_closing_a_pool_while_its_worker_prestarts_kills_it_and_later_jobs_are_refused():
+    before = _live_children()
+    warm = WorkerPool(1, selftest_config())
+    warm.prestart()
+    assert wait_until(lambda: _live_children() - before, timeout_s=60)
+    started = _live_children() - before
+    warm.close()  # most likely still importing bpy
+    assert wait_until(lambda: all(is_gone(pid) for pid in started), timeout_s=30)
+    with pytest.raises(WorkerClosed):
+        warm.run("selftest", {})

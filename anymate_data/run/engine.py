@@ -119,6 +119,10 @@ class Stage:
     def close(self, resources: Any) -> None:
         pass
 
+    def prestart(self, resources: Any) -> None:
+        """Begin readying `resources` in the background (extract: start a Blender worker) while the
+        engine lists the work; called for a `waits_on_workers` stage on the local executor."""
+
     def process(self, item: WorkItem, run: RunDir, config: Config, resources: Any) -> Record:
         raise NotImplementedError
 
@@ -384,7 +388,13 @@ def run_stage(stage: Stage, run: RunDir, config: Config, force: bool = False, qu
     finalize, and summarize the stage's records."""
     require_upstream(run, stage.name)
     prepare_stage(stage, run, config, force)
-    tasks, pending = plan_tasks(stage, run, config)
+    if stage.waits_on_workers and config.run.executor != "ray":  # on Ray they start in its workers
+        stage.prestart(_resources_for(stage, run, config))
+    try:
+        tasks, pending = plan_tasks(stage, run, config)
+    except BaseException:
+        close_open_resources()
+        raise
     if config.run.executor == "ray":
         from anymate_data.executors.ray import run_tasks_ray
 

@@ -1,9 +1,10 @@
 """extract: Blender workers turn each registered source file into a rig record (anymate_data/rig.py).
 
 The executor's threads (processes on Ray) share `run.workers` persistent Blender workers
-(anymate_data/workers/pool.py), each of which imports bpy once and handles many assets; the supervisor
-enforces the per-asset timeout and the worker's memory cap and replaces a worker that crashes. The
-rig is written by the worker itself, atomically, to `stages/extract/outputs/<id[:2]>/<id>.npz`.
+(anymate_data/workers/pool.py), each of which imports bpy once and handles many assets (on the local
+executor the first one starts while the engine lists the work); the supervisor enforces the
+per-asset timeout and the worker's memory cap and replaces a worker that crashes. The rig is written
+by the worker itself, atomically, to `stages/extract/outputs/<id[:2]>/<id>.npz`.
 
 With `extract.prescreen` (default on) the supervisor first asks `anymate_data.formats.prescreen`
 whether the file certainly holds no skin; when it says so, and the pre-import checks that Blender's
@@ -132,6 +133,9 @@ class ExtractStage(Stage):
 
     def close(self, pool) -> None:
         pool.close()
+
+    def prestart(self, pool) -> None:
+        pool.prestart()
 
     def process(self, item: WorkItem, run: RunDir, config: Config, pool) -> Record:
         source = run.absolute(item.payload["source"])

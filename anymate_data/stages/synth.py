@@ -94,6 +94,9 @@ class SynthStage(Stage):
     def close(self, pool) -> None:
         pool.close()
 
+    def prestart(self, pool) -> None:
+        pool.prestart()
+
     def process(self, item: WorkItem, run: RunDir, config: Config, pool) -> Record:
         log = run.log_path(self.name, item.asset_id)
         log.parent.mkdir(parents=True, exist_ok=True)

@@ -432,8 +432,9 @@ class BlenderWorker:
 class WorkerPool:
     """Up to `size` Blender workers shared by any number of threads.
 
-    `run` blocks until a worker is free. Workers start on first need; one that died (crash, timeout,
-    memory cap) or served `recycle_after` jobs is dropped and a fresh one starts for a later job.
+    `run` blocks until a worker is free. Workers start on first need (one may start ahead: `prestart`);
+    one that died (crash, timeout, memory cap) or served `recycle_after` jobs is dropped and a fresh
+    one starts for a later job.
     Closing the pool (or leaving its `with` block, or the interpreter exiting) kills every worker;
     jobs running at that moment raise WorkerClosed.
     """
@@ -476,6 +477,18 @@ class WorkerPool:
             if not (result.reason or "").startswith("crashed:"):
                 break
         return result
+
+    def prestart(self) -> None:
+        """Start one worker in the background, so that the first job finds it ready; the others
+        start when jobs need them. A worker that cannot start is the error of the job that needs it."""
+        threading.Thread(target=self._start_one, name="worker-prestart", daemon=True).start()
+
+    def _start_one(self) -> None:
+        try:
+            worker = self._acquire()
+        except WorkerError:  # cannot start, or the pool closed meanwhile
+            return
+        self._release(worker)
 
     def close(self) -> None:
         with self._condition:
