@@ -190,7 +190,8 @@ def measure_set(name: str, files: list[Path], repeats: int, per_asset_process_re
 
 def run(sizes: Sizes | None = None) -> dict:
     sizes = sizes or Sizes()
-    repeats = sizes.pick(3, 1)
+    # 5: the two-worker and floor ratios swing by 10-15% between repeats on a shared 2-core machine.
+    repeats = sizes.pick(5, 1)
     per_process_repeats = sizes.pick(2, 1)
     sets = extract_sets(sizes)
     results = {name: measure_set(name, files, repeats, per_process_repeats) for name, files in sets.items()}

@@ -182,7 +182,7 @@ def run(sizes: Sizes | None = None) -> dict:
         return {"skipped": f"ray not importable: {exc}", "figures": {}}
 
     sizes = sizes or Sizes()
-    repeats = sizes.pick(2, 1)  # 2: every repeat starts 4 clusters per set (~7 min for 3 repeats)
+    repeats = sizes.pick(3, 1)  # every repeat starts 4 clusters per set: ~7 min in all
     sets = extract_sets(sizes)
     # A RAY_ADDRESS in the environment would make ray.init join that cluster: this benchmark starts its own.
     ray_address = os.environ.pop("RAY_ADDRESS", None)
