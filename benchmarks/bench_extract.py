@@ -19,7 +19,10 @@ Each repeat runs, back to back:
 Each of our runs is split into its start-up (planning, and a first Blender worker starting: the same
 whatever the number of assets) and the work after it; the two-worker speedup is that of the work, and
 the start-up is reported on its own (and the whole wall clock's ratio too). Ratios are computed per
-repeat from these side-by-side runs.
+repeat from these side-by-side runs. Our stage runs twice per repeat and worker count, in the order
+1 worker, 2 workers, floor, 2 workers, 1 worker, and each of its times is the mean of its two runs:
+a machine whose speed drifts steadily during a repeat then shifts neither the two-worker ratio nor
+the floor ratio (the host of a shared machine changes speed within seconds).
 """
 
 from __future__ import annotations
@@ -94,6 +97,12 @@ def _ours(run, workers: int, config=None) -> dict:
     }
 
 
+def _mean_run(a: dict, b: dict) -> dict:
+    """Two runs of the same configuration as one: the mean of each time, the rest of the first."""
+    return {**a, **{k: (a[k] + b[k]) / 2 for k in a if k.endswith("_s") and a[k] is not None and b[k] is not None},
+            "runs": 2}
+
+
 def _floor_command(files: list[Path], out: Path) -> list[str]:
     return [sys.executable, "-m", "benchmarks.blender_floor", "--out", str(out), *map(str, files)]
 
@@ -135,9 +144,12 @@ def measure_set(name: str, files: list[Path], repeats: int, per_asset_process_re
     _floor(sources[:1])  # warm-up: Blender's libraries into the page cache, for every method alike
     w1, w2, floor, per_process, w1_small, w2_small = [], [], [], [], [], []
     for r in range(repeats):
-        w1.append(_ours(run, 1))
-        w2.append(_ours(run, 2))
+        # 1 worker, 2 workers, the floor, 2 workers, 1 worker: each pair is centred on the floor, so a
+        # machine that drifts steadily faster or slower shifts neither ratio.
+        first_w1, first_w2 = _ours(run, 1), _ours(run, 2)
         floor.append(_floor(sources))
+        w2.append(_mean_run(first_w2, _ours(run, 2)))
+        w1.append(_mean_run(first_w1, _ours(run, 1)))
         w1_small.append(_ours(small, 1))
         w2_small.append(_ours(small, 2))
         if r < per_asset_process_repeats:

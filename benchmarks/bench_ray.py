@@ -8,8 +8,9 @@ synthetic assets), each ingested once into a run directory of its own. Each repe
 * **Ray, 1 worker** and **Ray, 2 workers**: a fresh local Ray cluster each, started the way the
   executor starts one when no address is given (``executors.ray.connect``: ``ray.init(num_cpus=workers)``),
   timed on its own; then the same ``run_stage`` with ``executor = "ray"`` (**cold**: the Ray worker
-  processes and their Blender workers start inside it), then once more on the same cluster (**warm**:
-  Ray keeps its worker processes and each keeps its Blender worker, so this is the steady state);
+  processes and their Blender workers start inside it), then twice more on the same cluster (**warm**,
+  the mean of the two: Ray keeps its worker processes and each keeps its Blender worker, so this is
+  the steady state);
   then ``ray.shutdown()``, and a wait until the Blender workers of that cluster have exited. The
   two-worker speedup is the warm runs' (start-up excluded); cold - warm is the start-up, reported on
   its own, and the cold runs' ratio too;
@@ -28,7 +29,7 @@ import sys
 import time
 from pathlib import Path
 
-from benchmarks.bench_extract import SUBSET_FRACTION, _ours
+from benchmarks.bench_extract import SUBSET_FRACTION, _mean_run, _ours
 from benchmarks.common import (
     BLENDER_WORKER_MODULE,
     WORK,
@@ -82,7 +83,9 @@ def _on_cluster(run, workers: int, warm: bool) -> dict:
         blender = _blender_workers()
         out["blender_workers_cold"] = len(blender)
         if warm:
-            out["warm"] = _ours(run, workers, config=config)
+            # Twice, as one: the mean of two back-to-back runs is steadier on a machine whose speed
+            # changes within seconds.
+            out["warm"] = _mean_run(_ours(run, workers, config=config), _ours(run, workers, config=config))
             after = _blender_workers()
             out["blender_workers_warm"] = len(after)
             out["blender_workers_reused"] = len(after & blender)  # the warm run's workers kept from the cold one

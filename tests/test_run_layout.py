@@ -2,6 +2,8 @@
 
 import dataclasses
 import json
+import os
+import stat
 
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -10,7 +12,7 @@ import pytest
 
 from anymate_data.config import Config
 from anymate_data.errors import UserError
-from anymate_data.run.atomic import atomic_path, atomic_write_text
+from anymate_data.run.atomic import atomic_path, atomic_write_text, replace_text
 from anymate_data.run.layout import RunDir
 from anymate_data.run.records import Record, details_type, read_records, record_schema, write_records
 from anymate_data.run.tasks import Task, TaskStore, WorkItem, bucket_of, make_tasks
@@ -85,6 +87,39 @@ def test_a_killed_writers_temporary_is_cleaned_by_the_next_write(tmp_path):
     (tmp_path / ".tmp-out.txt.abc").write_text("left by a killed writer")
     atomic_write_text(tmp_path / "out.txt", "done")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.txt"]
+
+
+def test_replace_text_writes_whole_files_with_the_umask_s_mode_into_a_new_folder(tmp_path):
+    target = tmp_path / "journal" / "a.json"
+    previous = os.umask(0o027)
+    try:
+        replace_text(target, "first")
+        replace_text(target, "second")
+    finally:
+        os.umask(previous)
+    assert target.read_text() == "second"
+    assert stat.S_IMODE(target.stat().st_mode) == 0o640
+    assert sorted(p.name for p in target.parent.iterdir()) == ["a.json"]  # no temporary left
+
+
+def test_journal_entries_and_attempt_counts_a_machine_crash_left_empty_or_cut_count_as_absent(tmp_path):
+    run = RunDir(tmp_path / "run")
+    log = tmp_path / "processed.txt"
+    items = (WorkItem("cut", "1"), WorkItem("empty", "2"), WorkItem("kept", "3"))
+    task = Task("extract", "b00004", items)
+    store = TaskStore(run.task_dir("extract", task.name))
+    store.journal(Record("kept", "extract", "ok", input_hash="3"))
+    store.journal(Record("cut", "extract", "ok", input_hash="1"))
+    whole = (store.journal_dir / "cut.json").read_text()
+    (store.journal_dir / "cut.json").write_text(whole[: len(whole) // 2])
+    (store.journal_dir / "empty.json").write_text("")
+    (store.journal_dir / "empty.attempts").write_text("")  # an attempt began; its count was lost
+    assert set(store.reusable_records()) == {("kept", "3")}
+    execute_task(CountingStage(log), str(run.root), Config().to_dict(), task)
+    assert processed(log) == ["cut", "empty"]
+    records = {r.asset_id: r for r in read_stage_records(run, "extract")}
+    assert {k: r.status for k, r in records.items()} == {"cut": "ok", "empty": "ok", "kept": "ok"}
+    assert records["empty"].attempt == 2 and records["cut"].attempt == 1
 
 
 def test_buckets_are_stable_when_assets_are_added():

@@ -339,6 +339,38 @@ def test_closing_the_pool_kills_running_jobs_and_leaves_no_child_processes():
         pool.run("ping")
 
 
+# What a first extract job would otherwise load: our handler, Blender's importer modules.
+EXTRACT_MODULES = ["anymate_data.blender.extract", "io_scene_fbx.import_fbx", "io_scene_gltf2.blender.imp.blender_gltf"]
+
+
+@pytest.mark.blender
+@pytest.mark.timeout(120)
+def test_a_worker_that_preloads_extract_has_its_handler_and_the_importers_ready_before_its_first_job():
+    with WorkerPool(1, selftest_config(preload=("extract",))) as warm:
+        first = warm.run("selftest", {"modules": EXTRACT_MODULES})
+    assert first.ok, first
+    assert first.result["modules_imported"] == EXTRACT_MODULES
+    assert first.result["frozen_objects"] > 10_000  # what it loaded is out of the collector's way
+
+
+@pytest.mark.blender
+@pytest.mark.timeout(120)
+def test_a_worker_that_preloads_nothing_loads_no_handler_before_its_first_job():
+    with WorkerPool(1, selftest_config()) as cold:
+        first = cold.run("selftest", {"modules": EXTRACT_MODULES})
+    assert first.ok and first.result["modules_imported"] == []
+
+
+@pytest.mark.blender
+@pytest.mark.timeout(120)
+def test_a_handler_that_cannot_be_preloaded_fails_its_own_jobs_and_nothing_else():
+    with WorkerPool(1, selftest_config(preload=("no_such_kind", "extract"))) as warm:
+        assert warm.run("selftest", {}).ok
+        unknown = warm.run("no_such_kind", {})
+        assert unknown.status == "failed" and unknown.reason == "internal_error:UnknownJobKind"
+        assert warm.run("selftest", {"modules": EXTRACT_MODULES}).result["modules_imported"] == EXTRACT_MODULES
+
+
 @pytest.mark.blender
 @pytest.mark.timeout(120)
 def test_a_jobs_cyclic_garbage_is_collected_after_it_and_what_survives_is_frozen(pool):

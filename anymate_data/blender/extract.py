@@ -46,7 +46,7 @@ import numpy as np
 
 from anymate_data.formats import names as node_names
 from anymate_data.blender.fidelity import check_fidelity
-from anymate_data.blender.importers import ImportedAsset, import_asset
+from anymate_data.blender.importers import ImportedAsset, import_asset, warm_up_importers
 from anymate_data.blender.poses import (
     ArmatureAction,
     armature_actions,
@@ -129,6 +129,12 @@ def extract_asset(params: dict) -> dict:
     rig.meta = {key: value for key, value in summary.items() if key not in ("timings", "importer_errors")}
     data = write_rig(Path(params["out"]), rig)
     return dict(summary, output_sha256=hashlib.sha256(data).hexdigest())
+
+
+def warm_up() -> None:
+    """Called by a worker that preloads this handler (anymate_data/blender/worker.py), before its first
+    job: the importers' one-time costs, so that they are start-up and not the first asset's time."""
+    warm_up_importers()
 
 
 def cap_keyframes(animations: list[ArmatureAction], max_keyframes: int) -> int:

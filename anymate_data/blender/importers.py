@@ -33,6 +33,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import dataclasses
+import importlib
 import os
 import re
 import sys
@@ -65,6 +66,20 @@ class ImportedAsset:
     sidecars: list[str]  # files a .gltf names, relative to asset_root
     stripped: list[str]  # texture references the importer did not see (the reference policy)
     default_poses: dict[str, DefaultPose]  # by armature object name: the file's pose of un-keyed channels
+
+
+# Blender's own importer modules that the import operators load on their first call (Collada's is C++).
+IMPORTER_MODULES = ("io_scene_fbx.import_fbx", "io_scene_gltf2.blender.imp.blender_gltf")
+
+
+def warm_up_importers() -> None:
+    """Pay once, before any asset, what a process's first import pays: Blender's first factory reset
+    (preferences and add-ons) and the importers' own modules (Blender's bundled code, nothing of an
+    asset). One that cannot be imported is left for its first asset to report."""
+    reset_scene()
+    for name in IMPORTER_MODULES:
+        with contextlib.suppress(ImportError):
+            importlib.import_module(name)
 
 
 def reset_scene() -> None:

@@ -53,6 +53,8 @@ SELFTEST_ENV = "ANYMATE_WORKER_SELFTEST"
 PRIVATE_DIR_ENV = "ANYMATE_WORKER_DIR"
 PRIVATE_DIR_PREFIX = "anymate-worker-"
 CPU_ENV = "ANYMATE_WORKER_CPU"  # the CPU to hold to, when the supervisor pins its workers
+# Job kinds (comma-separated) whose handlers are made ready before the first ping is answered.
+PRELOAD_ENV = "ANYMATE_WORKER_PRELOAD"
 
 TRACEBACK_FRAMES = 8
 PARENT_CHECK_INTERVAL_S = 0.5
@@ -140,6 +142,18 @@ class Handlers:
             module_name, function_name = HANDLERS[kind].split(":")
             self._functions[kind] = getattr(importlib.import_module(module_name), function_name)
         return self._functions[kind]
+
+    def preload(self, kind: str) -> None:
+        """Import the handler of `kind` and run its module's `warm_up()`, if it has one, so that the
+        first job does not pay what every process pays once (module imports, Blender's first factory
+        reset). A handler that fails here prints why and fails its own jobs later, as without it."""
+        try:
+            function = self.find(kind)
+            warm_up = getattr(sys.modules[function.__module__], "warm_up", None)
+            if warm_up is not None:
+                warm_up()
+        except Exception:  # noqa: BLE001
+            traceback.print_exc(limit=-TRACEBACK_FRAMES)
 
 
 _factory_reset_done = False
@@ -239,6 +253,10 @@ def main() -> None:
     import bpy  # after the fd moves: whatever Blender prints while starting must not reach the protocol
 
     handlers = Handlers(bpy, selftest=os.environ.get(SELFTEST_ENV) == "1")
+    # Before the first ping is answered, so that it counts as start-up, not as the first asset's time.
+    for kind in filter(None, os.environ.get(PRELOAD_ENV, "").split(",")):
+        handlers.preload(kind)
+    settle_garbage()
     streams.point_output_at(streams.devnull)
     serve(bpy, handlers, streams)
     # EOF on requests: the supervisor is gone (it kills us rather than closing the pipe when it is not).
@@ -275,6 +293,7 @@ def selftest_job(params: dict) -> dict:
     signal: str          send ourselves that signal (SIGSEGV, SIGKILL, ...)
     cycle: bool          leave a reference cycle behind as garbage (the result of a later job says
                          whether it is still alive)
+    modules: list[str]   the result says which of these modules this process has imported
     """
     started_at = time.time()  # wall clock, comparable across processes: tests check overlaps
     if "print" in params:
@@ -313,7 +332,8 @@ def selftest_job(params: dict) -> dict:
             "cpus": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
             "pid": os.getpid(), "cwd": os.getcwd(), "isolated": bool(sys.flags.isolated),
             "numpy_file": numpy.__file__, "allocated_mb": len(held) * ALLOCATION_CHUNK_MB,
-            "started_at": started_at, "ended_at": time.time()}
+            "started_at": started_at, "ended_at": time.time(),
+            "modules_imported": [name for name in params.get("modules", []) if name in sys.modules]}
 
 
 class _Cycle:

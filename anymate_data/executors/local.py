@@ -75,7 +75,8 @@ def run_tasks_local(stage: Stage, run: RunDir, config: Config, tasks: list[Task]
         def done(summary: TaskSummary, task: Task) -> None:
             summaries.append(summary)
             counts.update(summary.counts)
-            bar.set_postfix({k: counts[k] for k in ("ok", "dropped", "failed")}, refresh=False)
+            if not bar.disable:  # a hidden bar would still format its postfix
+                bar.set_postfix({k: counts[k] for k in ("ok", "dropped", "failed")}, refresh=False)
             bar.update(len(task.items))
 
         if stage.waits_on_workers and len(tasks) > 1:

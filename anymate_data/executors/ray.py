@@ -71,6 +71,7 @@ def run_tasks_ray(stage: Stage, run: RunDir, config: Config, tasks: list[Task], 
                 summary = ray.get(ref)
                 summaries.append(summary)
                 counts.update(summary.counts)
-                bar.set_postfix({k: counts[k] for k in ("ok", "dropped", "failed")}, refresh=False)
+                if not bar.disable:  # a hidden bar would still format its postfix
+                    bar.set_postfix({k: counts[k] for k in ("ok", "dropped", "failed")}, refresh=False)
                 bar.update(len(task.items))
     return summaries

@@ -15,6 +15,7 @@ import json
 import os
 import shutil
 import tempfile
+import threading
 from pathlib import Path
 from typing import Iterator
 
@@ -66,6 +67,30 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 def atomic_write_text(path: Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def replace_text(path: Path, text: str) -> None:
+    """`text` at `path`, visible only when complete (a temporary file renamed onto it), but not forced
+    to disk: proof against a crash of the process, not of the machine, where the newest such files
+    may come back missing or empty. For bookkeeping whose loss only means work done again (a task's
+    journal), whose readers treat a file they cannot parse as absent. Without the two disk flushes of
+    `atomic_path` it costs a few system calls; nor does it sweep stale temporaries: its folder is
+    removed whole when the work it tracks completes."""
+    path = Path(path)
+    # One name per writing thread: the same path has one writer at a time, and a leftover of a dead
+    # writer with the same name is simply overwritten.
+    tmp = path.with_name(f".tmp-{path.name}.{os.getpid()}-{threading.get_native_id()}")
+    flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC
+    try:
+        fd = os.open(tmp, flags, 0o666)  # the umask applies, as to any file the process creates
+    except FileNotFoundError:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(tmp, flags, 0o666)
+    try:
+        os.write(fd, text.encode("utf-8"))
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
 
 
 def atomic_write_json(path: Path, obj) -> None:

@@ -102,6 +102,7 @@ def details_type(cls: type) -> pa.StructType:
     return pa.struct([pa.field(f.name, arrow_type(hints[f.name])) for f in dataclasses.fields(cls)])
 
 
+@functools.cache
 def record_schema(details: type) -> pa.Schema:
     """The schema of a stage's record files: the shared columns and the stage's `details` struct."""
     return BASE_SCHEMA.insert(BASE_SCHEMA.get_field_index("attempt") + 1, pa.field("details", details_type(details)))
@@ -217,7 +218,8 @@ def write_records(path: Path, records: Iterable[Record], details: type) -> None:
 
 def read_records(path: Path) -> list[Record]:
     """The records of one file, in the schema it was written with."""
-    table = pq.read_table(Path(path))
+    with pq.ParquetFile(Path(path)) as records_file:  # one file: no dataset discovery
+        table = records_file.read()
     if not pa.types.is_struct(table.schema.field("details").type):  # a JSON string: the untyped layout
         raise UserError(f"{path} holds records of an earlier anymate-data (details as JSON text); "
                         "redo the stage that wrote them with --force")

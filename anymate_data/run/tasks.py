@@ -6,7 +6,10 @@ adding assets to a run leaves every old asset in the task it was in. A task is c
 
 Inside a task in progress, each finished asset's record goes to `journal/<id>.json` at once, so a
 crash (even SIGKILL) loses at most the assets in flight; the rerun reuses journal entries and the
-records of an earlier completion whose (asset id, input hash) still match.
+records of an earlier completion whose (asset id, input hash) still match. Journal entries and
+attempt counts are written whole but not flushed to disk (`replace_text`): a crash of the machine
+may lose the newest or leave them empty, which only means those assets are done again, so an entry
+that cannot be read counts as absent. The task's records and `done.json` are flushed.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import shutil
 from pathlib import Path
 from typing import Any, Iterable
 
-from anymate_data.run.atomic import atomic_write_json, atomic_write_text
+from anymate_data.run.atomic import atomic_write_json, replace_text
 from anymate_data.run.records import Record, read_records, write_records
 
 RETRYABLE_PREFIX = "internal_error"
@@ -46,6 +49,14 @@ class Task:
         for item in sorted(self.items, key=lambda i: i.asset_id):
             h.update(f"{item.asset_id}:{item.input_hash}\n".encode())
         return h.hexdigest()
+
+
+def _journal_entry(path: Path) -> Record | None:
+    """The record a journal file holds, or None for one a machine crash left empty or cut."""
+    try:
+        return Record.from_json(path.read_text())
+    except (ValueError, TypeError, KeyError):
+        return None
 
 
 def bucket_of(asset_id: str, buckets: int) -> int:
@@ -97,19 +108,25 @@ class TaskStore:
         if self.records_path.is_file():
             found.extend(read_records(self.records_path))
         if self.journal_dir.is_dir():
-            found.extend(Record.from_json(p.read_text()) for p in sorted(self.journal_dir.glob("*.json")))
+            found.extend(filter(None, map(_journal_entry, sorted(self.journal_dir.glob("*.json")))))
         return {
             (r.asset_id, r.input_hash): r for r in found if not (r.reason or "").startswith(RETRYABLE_PREFIX)
         }
 
     def journal(self, record: Record) -> None:
-        atomic_write_text(self.journal_dir / f"{record.asset_id}.json", record.to_json())
+        replace_text(self.journal_dir / f"{record.asset_id}.json", record.to_json())
 
     def begin_attempt(self, asset_id: str) -> int:
-        """Count an attempt before the work starts, so a crash of the whole run is remembered."""
+        """Count an attempt before the work starts, so a crash of the whole run is remembered (a count
+        a machine crash left empty counts as one attempt)."""
         path = self.journal_dir / f"{asset_id}.attempts"
-        attempts = int(path.read_text()) + 1 if path.is_file() else 1
-        atomic_write_text(path, str(attempts))
+        try:
+            text = path.read_text()
+        except FileNotFoundError:
+            attempts = 1
+        else:
+            attempts = (int(text) if text.strip().isdigit() else 1) + 1
+        replace_text(path, str(attempts))
         return attempts
 
     def finish(self, task: Task, records: list[Record], details: type) -> None:

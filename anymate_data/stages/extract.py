@@ -95,6 +95,7 @@ def worker_config(config: Config):
         recycle_after=config.extract.recycle_after,
         # The local executor's workers share this process's CPUs; Ray places its processes itself.
         pin_cpus=config.run.executor == "local",
+        preload=("extract",),
     )
 
 

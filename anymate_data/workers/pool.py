@@ -22,6 +22,7 @@ orphan of a killed worker is reaped by init, not by us.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import math
@@ -52,6 +53,7 @@ WORKER_MODULE = "anymate_data.blender.worker"
 PRIVATE_DIR_ENV = "ANYMATE_WORKER_DIR"
 PRIVATE_DIR_PREFIX = "anymate-worker-"
 CPU_ENV = "ANYMATE_WORKER_CPU"
+PRELOAD_ENV = "ANYMATE_WORKER_PRELOAD"
 WORKER_PID_FILE = "worker.pid"  # in the private dir: which process the dir belongs to
 STATUSES = ("ok", "dropped", "failed")
 LOG_TAIL_BYTES = 4096
@@ -80,6 +82,9 @@ class WorkerConfig:
     # Pool only: each worker on a CPU of its own (least used first). One process spreading Blender's
     # threads over both cores of a 2-core machine ran its jobs slower than when held to one core.
     pin_cpus: bool = False
+    # Job kinds whose handlers each worker makes ready while it starts (imports, the importers' first
+    # use), so that this is paid as start-up, while the supervisor still lists the work.
+    preload: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -128,7 +133,7 @@ def worker_command(config: WorkerConfig) -> list[str]:
 
 
 def worker_env(private_dir: Path, extra_env: Mapping[str, str], hash_seed: int | None = None,
-               cpu: int | None = None) -> dict[str, str]:
+               cpu: int | None = None, preload: tuple[str, ...] = ()) -> dict[str, str]:
     """A minimal environment: nothing of the caller's leaks in (HOME points at the private dir, so no
     user Blender config or startup scripts are read either)."""
     env = {
@@ -147,6 +152,8 @@ def worker_env(private_dir: Path, extra_env: Mapping[str, str], hash_seed: int |
         env["PYTHONHASHSEED"] = str(hash_seed)
     if cpu is not None:
         env[CPU_ENV] = str(cpu)  # the worker binds itself to it before it starts a thread
+    if preload:
+        env[PRELOAD_ENV] = ",".join(preload)
     return env
 
 
@@ -227,7 +234,8 @@ class BlenderWorker:
                         cwd=self._private_dir,  # never the caller's folder: it may hold planted modules
                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=stderr,
                         start_new_session=True,  # its own process group and session: killed as a unit
-                        env=worker_env(self._private_dir, self.config.extra_env, self.config.hash_seed, self.cpu),
+                        env=worker_env(self._private_dir, self.config.extra_env, self.config.hash_seed, self.cpu,
+                                       self.config.preload),
                     )
             except OSError as exc:
                 self._remove_private_dir()
@@ -394,6 +402,14 @@ class BlenderWorker:
                 name = f"signal{-code}"
             return _JobLost(f"crashed:{name}", f"the worker was killed by {name}")
         return _JobLost(f"crashed:exit{code}", f"the worker exited with code {code}")
+
+    def signal_kill(self) -> None:
+        """SIGKILL the worker's process group without waiting for it to die, so that several workers
+        die at once; `close` then kills the rest of the session and reaps it."""
+        with self._lock:
+            if self._process is not None and self._process.returncode is None:
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(self.pid, signal.SIGKILL)  # unreaped: the pid still names our worker
 
     def _kill(self) -> None:
         """SIGKILL the worker's whole session, then reap the worker. Idempotent."""
@@ -577,6 +593,8 @@ class WorkerPool:
 
 def _close_workers(workers: set[BlenderWorker]) -> None:
     # A module-level function holding only the set: weakref.finalize must not keep the pool alive.
+    for worker in list(workers):
+        worker.signal_kill()
     for worker in list(workers):
         worker.close()
     workers.clear()
