@@ -436,6 +436,45 @@ def test_pinned_workers_each_hold_to_a_cpu_of_their_own():
         assert free.run("selftest", {}).result["cpus"] == allowed  # not pinned unless asked
 
 
+def test_cpu_claims_are_exclusive_across_processes_and_released_when_their_holder_dies():
+    from anymate_data.workers.pool import claim_free_cpu
+
+    allowed = sorted(os.sched_getaffinity(0))
+    claims = [claim_free_cpu() for _ in allowed]
+    try:
+        assert sorted(c.cpu for c in claims) == allowed  # each CPU once
+        assert claim_free_cpu() is None  # all held: the next worker runs unpinned
+        # Another process sees them held too, and gets one once this process lets it go.
+        probe = ("import sys; from anymate_data.workers.pool import claim_free_cpu; "
+                 "claim = claim_free_cpu(); print(-1 if claim is None else claim.cpu)")
+
+        def other() -> str:
+            return subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True,
+                                  timeout=60).stdout.strip()
+
+        assert other() == "-1"
+        claims[0].release()
+        assert other() == str(claims[0].cpu)
+    finally:
+        for claim in claims:
+            claim.release()
+    holder = subprocess.Popen([sys.executable, "-c", "import time; from anymate_data.workers.pool import "
+                               "claim_free_cpu; claims = [claim_free_cpu() for _ in range(64)]; print('held', "
+                               "flush=True); time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert claim_free_cpu() is None
+        holder.kill()
+        holder.wait()
+        mine = claim_free_cpu()
+        assert mine is not None and mine.cpu == allowed[0]  # the kernel dropped the dead holder's locks
+        mine.release()
+    finally:
+        holder.kill()
+        holder.wait()
+        holder.stdout.close()
+
+
 ORPHANING_SUPERVISOR = """
 import sys, time
 from anymate_data.workers.pool import WorkerConfig, WorkerPool

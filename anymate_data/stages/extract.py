@@ -93,8 +93,9 @@ def worker_config(config: Config):
         timeout_s=config.extract.timeout_s,
         memory_limit_mb=config.extract.memory_limit_mb,
         recycle_after=config.extract.recycle_after,
-        # The local executor's workers share this process's CPUs; Ray places its processes itself.
-        pin_cpus=config.run.executor == "local",
+        # Each Blender worker on a CPU of its own, whichever supervisor started it (the local
+        # executor's threads or a Ray worker process): the claims are the machine's.
+        pin_cpus=True,
         preload=("extract",),
     )
 

@@ -23,6 +23,7 @@ orphan of a killed worker is reaped by init, not by us.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import itertools
 import json
 import math
@@ -79,8 +80,9 @@ class WorkerConfig:
     hash_seed: int | None = None
     crash_retries: int = 0  # pool only: rerun a job that crashed its worker on a fresh worker
     poll_interval_s: float = 0.05  # memory and liveness checks while a job runs
-    # Pool only: each worker on a CPU of its own (least used first). One process spreading Blender's
-    # threads over both cores of a 2-core machine ran its jobs slower than when held to one core.
+    # Pool only: each worker on a CPU that no other worker of this machine holds (`claim_free_cpu`),
+    # unpinned when none is free. One process spreading Blender's threads over both cores of a
+    # 2-core machine ran its jobs slower than when held to one core.
     pin_cpus: bool = False
     # Job kinds whose handlers each worker makes ready while it starts (imports, the importers' first
     # use), so that this is paid as start-up, while the supervisor still lists the work.
@@ -188,12 +190,55 @@ def _process_runs(pid: int) -> bool:
     return stat is not None and stat.state != "Z"
 
 
+class CpuClaim:
+    """One CPU of this machine held for one worker: an exclusive lock on a file of that CPU's, which
+    the kernel releases when the holder's process dies, whatever kills it."""
+
+    def __init__(self, cpu: int, fd: int):
+        self.cpu = cpu
+        self._fd: int | None = fd
+
+    def release(self) -> None:
+        fd, self._fd = self._fd, None
+        if fd is not None:
+            os.close(fd)  # closing the only descriptor drops its lock
+
+
+CPU_CLAIMS_DIR_PREFIX = "anymate-cpu-claims-"
+
+
+def claim_free_cpu() -> CpuClaim | None:
+    """The first CPU this process may run on that no worker of this user on this machine holds, or
+    None when every one is held. One rule for every supervisor: the local executor's threads, each Ray
+    worker process, two runs at once."""
+    if not hasattr(os, "sched_getaffinity"):
+        return None
+    folder = Path(tempfile.gettempdir()) / f"{CPU_CLAIMS_DIR_PREFIX}{os.getuid()}"
+    try:
+        folder.mkdir(mode=0o700, exist_ok=True)
+    except OSError:
+        return None
+    for cpu in sorted(os.sched_getaffinity(0)):
+        try:
+            fd = os.open(folder / f"{cpu}.lock", os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+        except OSError:
+            return None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:  # held by another worker
+            os.close(fd)
+            continue
+        return CpuClaim(cpu, fd)
+    return None
+
+
 class BlenderWorker:
     """One worker process. `run` serves one job at a time; `close` may be called from any thread."""
 
-    def __init__(self, config: WorkerConfig | None = None, cpu: int | None = None):
+    def __init__(self, config: WorkerConfig | None = None, cpu_claim: CpuClaim | None = None):
         self.config = config or WorkerConfig()
-        self.cpu = cpu  # the CPU the process holds itself to; None: any
+        self._cpu_claim = cpu_claim
+        self.cpu = cpu_claim.cpu if cpu_claim else None  # the CPU the process holds itself to; None: any
         self.pid: int | None = None
         self.blender_version: str | None = None
         self.start_seconds: float | None = None
@@ -439,6 +484,8 @@ class BlenderWorker:
                     pass
         if self._private_dir is not None:
             self._remove_private_dir()
+        if self._cpu_claim is not None:
+            self._cpu_claim.release()
 
     def _remove_private_dir(self) -> None:
         shutil.rmtree(self._private_dir, ignore_errors=True)
@@ -549,7 +596,7 @@ class WorkerPool:
             with self._condition:
                 if self._closed:
                     raise WorkerClosed("the worker pool is closed")
-                worker = BlenderWorker(self.config, self._free_cpu())
+                worker = BlenderWorker(self.config, claim_free_cpu() if self.config.pin_cpus else None)
                 self._workers.add(worker)
             try:
                 worker.start()
@@ -566,13 +613,6 @@ class WorkerPool:
         raise WorkerStartError(f"could not start a Blender worker in {START_ATTEMPTS} attempts: "
                                + " | ".join(failures))
 
-    def _free_cpu(self) -> int | None:
-        """With `pin_cpus`, the CPU (of those this process may use) that the fewest workers hold."""
-        if not self.config.pin_cpus or not hasattr(os, "sched_getaffinity"):
-            return None
-        held = [worker.cpu for worker in self._workers]
-        return min(sorted(os.sched_getaffinity(0)), key=held.count)
-
     def _release(self, worker: BlenderWorker) -> None:
         reusable = worker.alive and worker.jobs_done < self.config.recycle_after
         with self._condition:
@@ -580,10 +620,11 @@ class WorkerPool:
                 self._idle.append(worker)
                 self._condition.notify()
                 return
+        worker.close()  # first: the worker that replaces it may then take its CPU
+        with self._condition:
             self._slots_taken -= 1
             self._workers.discard(worker)
             self._condition.notify()
-        worker.close()
 
     def _forget(self, worker: BlenderWorker) -> None:
         with self._condition:
