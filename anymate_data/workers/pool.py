@@ -31,6 +31,7 @@ import os
 import selectors
 import shutil
 import signal
+import stat
 import subprocess
 import sys
 import tempfile
@@ -216,11 +217,14 @@ def claim_free_cpu() -> CpuClaim | None:
     folder = Path(tempfile.gettempdir()) / f"{CPU_CLAIMS_DIR_PREFIX}{os.getuid()}"
     try:
         folder.mkdir(mode=0o700, exist_ok=True)
+        found = os.lstat(folder)
     except OSError:
+        return None
+    if not stat.S_ISDIR(found.st_mode) or found.st_uid != os.getuid():  # a link, or someone else's
         return None
     for cpu in sorted(os.sched_getaffinity(0)):
         try:
-            fd = os.open(folder / f"{cpu}.lock", os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+            fd = os.open(folder / f"{cpu}.lock", os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW, 0o600)
         except OSError:
             return None
         try:
