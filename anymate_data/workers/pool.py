@@ -453,9 +453,11 @@ class BlenderWorker:
         return _JobLost(f"crashed:exit{code}", f"the worker exited with code {code}")
 
     def signal_kill(self) -> None:
-        """SIGKILL the worker's process group without waiting for it to die, so that several workers
-        die at once; `close` then kills the rest of the session and reaps it."""
+        """Begin `close`: mark the worker closed (so that a job running on it raises WorkerClosed
+        rather than reporting a crash) and SIGKILL its process group without waiting for it to die, so
+        that several workers die at once; `close` then kills the rest of the session and reaps it."""
         with self._lock:
+            self._closing = True
             if self._process is not None and self._process.returncode is None:
                 with contextlib.suppress(ProcessLookupError, PermissionError):
                     os.killpg(self.pid, signal.SIGKILL)  # unreaped: the pid still names our worker
