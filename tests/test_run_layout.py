@@ -14,7 +14,8 @@ from anymate_data.config import Config
 from anymate_data.errors import UserError
 from anymate_data.run.atomic import atomic_path, atomic_write_text, replace_text
 from anymate_data.run.layout import RunDir
-from anymate_data.run.records import Record, details_type, read_records, record_schema, write_records
+from anymate_data.run.records import (PLAIN_ENCODING_MAX_ROWS, Record, details_type, read_records, record_schema,
+                                      write_records)
 from anymate_data.run.tasks import Task, TaskStore, WorkItem, bucket_of, make_tasks
 from anymate_data.run.engine import Stage, downstream_of, execute_task, prepare_stage, read_stage_records
 
@@ -49,9 +50,10 @@ def test_records_round_trip_with_the_documented_schema(tmp_path):
         Record("c" * 64, "extract", "ok", details={"flagged": True}),  # a dict of the fields is completed
     ]
     path = tmp_path / "records.parquet"
-    write_records(path, records, Outer)
+    written = write_records(path, records, Outer)
     assert pq.read_schema(path).equals(record_schema(Outer))
     back = read_records(path)
+    assert written == back  # what the writer hands back is what any reader gets
     assert [r.asset_id for r in back] == ["a" * 64, "b" * 64, "c" * 64]  # sorted by id
     assert back[0].details == {"counts": {"bones": 3, "ratio": None}, "warnings": ["w"], "flagged": False,
                                "points": [[1.0, 2.0, 3.0]]}
@@ -60,6 +62,20 @@ def test_records_round_trip_with_the_documented_schema(tmp_path):
     # A query reads a value by its column, as any Parquet reader does.
     table = pq.read_table(path)
     assert pc.struct_field(table["details"], ["counts", "bones"]).to_pylist() == [3, None, None]
+
+
+@pytest.mark.parametrize("rows", [1, PLAIN_ENCODING_MAX_ROWS, PLAIN_ENCODING_MAX_ROWS + 1, 200])
+def test_small_records_files_are_written_plain_and_larger_ones_compressed_both_read_back_whole(tmp_path, rows):
+    records = [Record(f"{i:04d}", "extract", "ok", seconds=i / 3, timings={"import_s": i / 7},
+                      details=Outer(counts=Inner(bones=i, ratio=i / 2), warnings=["same"] * (i % 3)))
+               for i in range(rows)]
+    path = tmp_path / "records.parquet"
+    written = write_records(path, records, Outer)
+    assert read_records(path) == written == sorted(records, key=lambda r: r.asset_id)
+    meta = pq.ParquetFile(path).metadata
+    codecs = {meta.row_group(g).column(c).compression for g in range(meta.num_row_groups)
+              for c in range(meta.num_columns)}
+    assert codecs == ({"UNCOMPRESSED"} if rows <= PLAIN_ENCODING_MAX_ROWS else {"ZSTD"})
 
 
 def test_details_that_are_not_the_stage_s_fields_are_refused(tmp_path):
@@ -122,6 +138,32 @@ def test_journal_entries_and_attempt_counts_a_machine_crash_left_empty_or_cut_co
     assert records["empty"].attempt == 2 and records["cut"].attempt == 1
 
 
+def test_a_completion_marker_a_machine_crash_left_empty_or_cut_makes_the_task_run_again_on_its_records(tmp_path):
+    run = RunDir(tmp_path / "run")
+    log = tmp_path / "processed.txt"
+    task = Task("extract", "b00005", (WorkItem("a", "1"), WorkItem("b", "2")))
+    store = TaskStore(run.task_dir("extract", task.name))
+    execute_task(CountingStage(log), str(run.root), Config().to_dict(), task)
+    whole = store.done_path.read_text()
+    for left in ("", whole[: len(whole) // 2]):
+        store.done_path.write_text(left)
+        assert not store.is_complete(task.digest)
+        summary = execute_task(CountingStage(log), str(run.root), Config().to_dict(), task)
+        assert summary.reused == 2 and store.is_complete(task.digest)
+    assert processed(log) == ["a", "b"]  # the records file had them: nothing was done twice
+
+
+def test_stage_records_known_in_memory_are_not_read_from_their_files(tmp_path):
+    run = RunDir(tmp_path / "run")
+    task = Task("extract", "b00006", (WorkItem("a", "1"),))
+    summary = execute_task(CountingStage(tmp_path / "log.txt"), str(run.root), Config().to_dict(), task)
+    expected = read_stage_records(run, "extract")
+    TaskStore(run.task_dir("extract", task.name)).records_path.write_bytes(b"not parquet")
+    assert read_stage_records(run, "extract", known={task.name: summary.records}) == expected
+    with pytest.raises(pa.ArrowInvalid):
+        read_stage_records(run, "extract")
+
+
 def test_buckets_are_stable_when_assets_are_added():
     ids = [f"{i:064x}" for i in range(200)]
     before = {i: t.name for t in make_tasks("s", [WorkItem(i, "h") for i in ids], 16) for i in (x.asset_id for x in t.items)}
@@ -180,6 +222,7 @@ def test_execute_task_reuses_journal_and_previous_records(tmp_path):
     assert processed(log) == ["id2", "id3"]
     assert summary.reused == 2 and summary.counts == {"ok": 4}
     assert store.is_complete(task.digest) and not store.journal_dir.exists()
+    assert summary.records == read_records(store.records_path)  # the stage's end need not read the file
     # One more asset in the same task: only it is processed.
     bigger = Task("extract", "b00001", items + (WorkItem("id9", "h9"),))
     assert not store.is_complete(bigger.digest)

@@ -24,6 +24,7 @@ import threading
 import time
 import traceback
 from collections import Counter
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -145,6 +146,8 @@ class TaskSummary:
     task: str
     counts: dict[str, int]
     reused: int
+    #: The task's records as its records file holds them: the stage's end needs not read them back.
+    records: list[Record] = dataclasses.field(default_factory=list)
 
 
 # Per-process resources of the stages, opened on first use (one Blender worker per pool process).
@@ -216,8 +219,8 @@ def execute_task(stage: Stage, run_root: str, config_dict: dict, task: Task) -> 
             record.attempt = attempt
         store.journal(record)
         records.append(record)
-    store.finish(task, records, stage.Details)
-    return TaskSummary(task.name, dict(Counter(r.status for r in records)), reused)
+    written = store.finish(task, records, stage.Details)
+    return TaskSummary(task.name, dict(Counter(r.status for r in records)), reused, written)
 
 
 def process_one(stage: Stage, item: WorkItem, run: RunDir, config: Config, resources: Any) -> Record:
@@ -310,22 +313,33 @@ def plan_tasks(stage: Stage, run: RunDir, config: Config) -> tuple[list[Task], l
     return tasks, pending
 
 
-def complete_record_files(run: RunDir, stage: str) -> list[Path]:
-    """The records files of the stage's complete tasks, in task order."""
+def complete_task_stores(run: RunDir, stage: str) -> list[TaskStore]:
+    """The stores of the stage's complete tasks, in task order."""
     tasks_dir = run.tasks_dir(stage)
     if not tasks_dir.is_dir():
         return []
     stores = (TaskStore(p) for p in sorted(tasks_dir.iterdir()) if not p.name.startswith("."))
-    return [store.records_path for store in stores if store.is_complete()]
+    return [store for store in stores if store.is_complete()]
 
 
-def read_stage_records(run: RunDir, stage: str) -> list[Record]:
-    """Records of the stage's complete tasks, one per asset (the first task's), sorted by asset id."""
+def complete_record_files(run: RunDir, stage: str) -> list[Path]:
+    """The records files of the stage's complete tasks, in task order."""
+    return [store.records_path for store in complete_task_stores(run, stage)]
+
+
+def read_stage_records(run: RunDir, stage: str, known: Mapping[str, list[Record]] | None = None) -> list[Record]:
+    """Records of the stage's complete tasks, one per asset (the first task's), sorted by asset id.
+
+    `known`: {task name: its records as its file holds them} for tasks whose records are in memory
+    (those an executor just ran: `TaskSummary.records`); their files are not read again.
+    """
     from anymate_data.run.records import read_records
 
+    known = known or {}
     by_id: dict[str, Record] = {}
-    for path in complete_record_files(run, stage):
-        for record in read_records(path):
+    for store in complete_task_stores(run, stage):
+        records = known.get(store.dir.name)
+        for record in read_records(store.records_path) if records is None else records:
             by_id.setdefault(record.asset_id, record)
     return [by_id[k] for k in sorted(by_id)]
 
@@ -398,13 +412,13 @@ def run_stage(stage: Stage, run: RunDir, config: Config, force: bool = False, qu
     if config.run.executor == "ray":
         from anymate_data.executors.ray import run_tasks_ray
 
-        run_tasks_ray(stage, run, config, pending, quiet=quiet)
+        summaries = run_tasks_ray(stage, run, config, pending, quiet=quiet)
     else:
         from anymate_data.executors.local import run_tasks_local
 
-        run_tasks_local(stage, run, config, pending, quiet=quiet)
+        summaries = run_tasks_local(stage, run, config, pending, quiet=quiet)
     stage.finalize(run, config, Upstream(run, stage.name))
-    records = read_stage_records(run, stage.name)
+    records = read_stage_records(run, stage.name, known={s.task: s.records for s in summaries})
     record_versions(stage, run, records)
     wanted = {item.asset_id for task in tasks for item in task.items}
     records = [r for r in records if r.asset_id in wanted]

@@ -203,17 +203,24 @@ def cut_message(text: str, limit: int = MAX_ERROR_CHARS) -> str:
     return text[: limit - len(note)] + note
 
 
-def records_table(records: Iterable[Record], details: type) -> pa.Table:
-    """The records as a table of `record_schema(details)`: `details` is the stage's `Details` class."""
-    rows = [r.to_row(details) for r in records]
-    return pa.Table.from_pylist(rows, schema=record_schema(details))
+# A records file of at most this many rows (a task of a few assets) is written without compression
+# or dictionaries: on a row or two of ~45 columns their set-up costs more CPU than the bytes they
+# save, in the supervisor that writes the file and in whoever reads it.
+PLAIN_ENCODING_MAX_ROWS = 16
 
 
-def write_records(path: Path, records: Iterable[Record], details: type) -> None:
-    """Write records sorted by asset id (deterministic files), atomically."""
-    table = records_table(sorted(records, key=lambda r: r.asset_id), details)
+def write_records(path: Path, records: Iterable[Record], details: type) -> list[Record]:
+    """Write records sorted by asset id (deterministic files), atomically and flushed to disk.
+
+    Returns the records as written: sorted, details checked and completed by `details`, equal to
+    what `read_records` gives back (the file's column types aside: an int in a float column)."""
+    rows = [r.to_row(details) for r in sorted(records, key=lambda r: r.asset_id)]
+    table = pa.Table.from_pylist(rows, schema=record_schema(details))
+    plain_encoding = table.num_rows <= PLAIN_ENCODING_MAX_ROWS
     with atomic_path(Path(path)) as tmp:
-        pq.write_table(table, tmp, compression="zstd")
+        pq.write_table(table, tmp, compression="none" if plain_encoding else "zstd",
+                       use_dictionary=not plain_encoding)
+    return [Record.from_row(row) for row in rows]
 
 
 def read_records(path: Path) -> list[Record]:

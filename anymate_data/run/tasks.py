@@ -9,7 +9,10 @@ crash (even SIGKILL) loses at most the assets in flight; the rerun reuses journa
 records of an earlier completion whose (asset id, input hash) still match. Journal entries and
 attempt counts are written whole but not flushed to disk (`replace_text`): a crash of the machine
 may lose the newest or leave them empty, which only means those assets are done again, so an entry
-that cannot be read counts as absent. The task's records and `done.json` are flushed.
+that cannot be read counts as absent. The task's records are flushed to disk before `done.json` is
+written; `done.json` itself is not flushed: whenever it exists the records are already on disk, and
+one a machine crash left empty or cut counts as not matching any digest (the task runs again,
+reusing those records).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import shutil
 from pathlib import Path
 from typing import Any, Iterable
 
-from anymate_data.run.atomic import atomic_write_json, replace_text
+from anymate_data.run.atomic import replace_text
 from anymate_data.run.records import Record, read_records, write_records
 
 RETRYABLE_PREFIX = "internal_error"
@@ -97,7 +100,10 @@ class TaskStore:
             return False
         if digest is None:
             return True
-        return json.loads(self.done_path.read_text()).get("digest") == digest
+        try:
+            return json.loads(self.done_path.read_text()).get("digest") == digest
+        except (ValueError, AttributeError):  # empty or cut by a machine crash: see the module's note
+            return False
 
     def reusable_records(self) -> dict[tuple[str, str | None], Record]:
         """Records already produced by this task, keyed by (asset id, input hash).
@@ -129,9 +135,10 @@ class TaskStore:
         replace_text(path, str(attempts))
         return attempts
 
-    def finish(self, task: Task, records: list[Record], details: type) -> None:
-        """Records first (`details`: the stage's `Details` class), then the completion marker, then the
-        journal goes."""
-        write_records(self.records_path, records, details)
-        atomic_write_json(self.done_path, {"digest": task.digest, "records": len(records)})
+    def finish(self, task: Task, records: list[Record], details: type) -> list[Record]:
+        """Records first (`details`: the stage's `Details` class), flushed, then the completion marker,
+        then the journal goes. Returns the records as written (see `write_records`)."""
+        written = write_records(self.records_path, records, details)
+        replace_text(self.done_path, json.dumps({"digest": task.digest, "records": len(records)}))
         shutil.rmtree(self.journal_dir, ignore_errors=True)
+        return written
