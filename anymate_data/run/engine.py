@@ -146,7 +146,7 @@ class TaskSummary:
     task: str
     counts: dict[str, int]
     reused: int
-    #: The task's records as its records file holds them: the stage's end needs not read them back.
+    #: The task's records as written (`write_records`): the stage's end need not read them back.
     records: list[Record] = dataclasses.field(default_factory=list)
 
 
@@ -330,7 +330,7 @@ def complete_record_files(run: RunDir, stage: str) -> list[Path]:
 def read_stage_records(run: RunDir, stage: str, known: Mapping[str, list[Record]] | None = None) -> list[Record]:
     """Records of the stage's complete tasks, one per asset (the first task's), sorted by asset id.
 
-    `known`: {task name: its records as its file holds them} for tasks whose records are in memory
+    `known`: {task name: its records as written} for tasks whose records are in memory
     (those an executor just ran: `TaskSummary.records`); their files are not read again.
     """
     from anymate_data.run.records import read_records
