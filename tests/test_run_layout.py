@@ -153,6 +153,17 @@ def test_a_completion_marker_a_machine_crash_left_empty_or_cut_makes_the_task_ru
     assert processed(log) == ["a", "b"]  # the records file had them: nothing was done twice
 
 
+def test_a_finished_task_folder_holds_its_records_and_marker_and_no_killed_writer_s_leftovers(tmp_path):
+    run = RunDir(tmp_path / "run")
+    task = Task("extract", "b00007", (WorkItem("a", "1"),))
+    folder = run.task_dir("extract", task.name)
+    folder.mkdir(parents=True)
+    for leftover in (".tmp-done.json.123-456", ".tmp-records.parquet.abc"):
+        (folder / leftover).write_text("left by a killed writer")
+    execute_task(CountingStage(tmp_path / "log.txt"), str(run.root), Config().to_dict(), task)
+    assert sorted(p.name for p in folder.iterdir()) == ["done.json", "records.parquet"]
+
+
 def test_stage_records_known_in_memory_are_not_read_from_their_files(tmp_path):
     run = RunDir(tmp_path / "run")
     task = Task("extract", "b00006", (WorkItem("a", "1"),))

@@ -72,10 +72,11 @@ def atomic_write_text(path: Path, text: str) -> None:
 def replace_text(path: Path, text: str) -> None:
     """`text` at `path`, visible only when complete (a temporary file renamed onto it), but not forced
     to disk: proof against a crash of the process, not of the machine, where the newest such files
-    may come back missing or empty. For bookkeeping whose loss only means work done again (a task's
-    journal), whose readers treat a file they cannot parse as absent. Without the two disk flushes of
-    `atomic_path` it costs a few system calls; nor does it sweep stale temporaries: its folder is
-    removed whole when the work it tracks completes."""
+    may come back missing or empty. For bookkeeping whose loss only means work looked at again (a
+    task's journal and completion marker), whose readers treat a file they cannot parse as absent.
+    Without the two disk flushes of `atomic_path` it costs a few system calls; nor does it sweep stale
+    temporaries: the caller does (`remove_stale_temporaries`) where the folder is not removed whole
+    when the work it tracks completes."""
     path = Path(path)
     # One name per writing thread: the same path has one writer at a time, and a leftover of a dead
     # writer with the same name is simply overwritten.

@@ -24,7 +24,7 @@ import shutil
 from pathlib import Path
 from typing import Any, Iterable
 
-from anymate_data.run.atomic import replace_text
+from anymate_data.run.atomic import remove_stale_temporaries, replace_text
 from anymate_data.run.records import Record, read_records, write_records
 
 RETRYABLE_PREFIX = "internal_error"
@@ -139,6 +139,7 @@ class TaskStore:
         """Records first (`details`: the stage's `Details` class), flushed, then the completion marker,
         then the journal goes. Returns the records as written (see `write_records`)."""
         written = write_records(self.records_path, records, details)
+        remove_stale_temporaries(self.done_path)  # the task's folder stays: sweep what a killed writer left
         replace_text(self.done_path, json.dumps({"digest": task.digest, "records": len(records)}))
         shutil.rmtree(self.journal_dir, ignore_errors=True)
         return written
